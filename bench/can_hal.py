@@ -2,7 +2,8 @@
 
 ``python bench/can_hal.py`` (in-process, python-can ``virtual``): the emulators run in a thread
 of the same process, so their time (and the GIL they share with the HAL) is part of each
-figure, as a slow device would be. It reports the HAL read + write time per cycle (p50, p99).
+figure, as a slow device would be. It reports the HAL read + write time per cycle (p50, p99),
+and the CPU time of the HAL's thread in it (its own code and python-can's, not the emulators').
 
 ``python bench/can_hal.py --cross-process [--seconds 60]`` (as root): the emulators run as
 ``python -m sim can-devices`` in another process over ``udp_multicast``, both inside a private
@@ -50,18 +51,24 @@ def in_process(cycles: int) -> dict:
     hal.configure()
     hal.activate()
     times = np.empty(cycles)
+    cpu = np.empty(cycles)
     for k in range(cycles):
-        t0 = time.perf_counter_ns()
+        c0, t0 = time.thread_time_ns(), time.perf_counter_ns()
         hal.read(k)
         hal.write(k, np.array([0.2, -0.1]))
         times[k] = time.perf_counter_ns() - t0
+        cpu[k] = time.thread_time_ns() - c0
         time.sleep(0.0005)
     missed = hal.missed_replies
     hal.cleanup()
     host.stop()
-    us = times / 1e3
+    for bus in [*device.values(), *mine.values()]:
+        bus.shutdown()
+    us, cpu_us = times / 1e3, cpu / 1e3
     return {"cycles": cycles, "read_write_p50_us": float(np.median(us)),
-            "read_write_p99_us": float(np.percentile(us, 99)), "missed_replies": missed}
+            "read_write_p99_us": float(np.percentile(us, 99)),
+            "hal_cpu_p50_us": float(np.median(cpu_us)),
+            "hal_cpu_p99_us": float(np.percentile(cpu_us, 99)), "missed_replies": missed}
 
 
 CLIENT = textwrap.dedent("""
@@ -73,12 +80,13 @@ CLIENT = textwrap.dedent("""
     hal = CanSlaveHal(NodeConfig(), {hw!r}, reply_timeout_s=0.0008, miss_limit=10**9)
     hal.configure()
     hal.activate()
-    durations = []
+    durations, cpu = [], []
     def step(i, t):
-        t0 = time.monotonic_ns()
+        c0, t0 = time.thread_time_ns(), time.monotonic_ns()
         hal.read(t0)
         hal.write(t0, np.zeros(2))
         durations.append(time.monotonic_ns() - t0)
+        cpu.append(time.thread_time_ns() - c0)
     loop = RateLoop(step, 1e-3)
     stats = loop.run(duration_s={seconds})
     d = np.array(durations)
@@ -86,6 +94,8 @@ CLIENT = textwrap.dedent("""
         cycles=int(d.size), in_time=float(np.mean(d < 1e6)), missed_replies=hal.missed_replies,
         exchange_p50_us=float(np.median(d) / 1e3),
         exchange_p99_us=float(np.percentile(d, 99) / 1e3),
+        hal_cpu_p50_us=float(np.median(cpu) / 1e3),
+        hal_cpu_p99_us=float(np.percentile(cpu, 99) / 1e3),
         late=stats.late, missed=stats.missed)))
     hal.cleanup()
 """)
@@ -133,13 +143,15 @@ def main() -> int:
     r = result["in_process"]
     print(f"in-process (virtual bus, emulators in a thread): HAL read+write p50 "
           f"{r['read_write_p50_us']:.0f} us, p99 {r['read_write_p99_us']:.0f} us over "
-          f"{r['cycles']} cycles, {r['missed_replies']} missed replies")
+          f"{r['cycles']} cycles, {r['missed_replies']} missed replies; the HAL thread's own "
+          f"CPU time per cycle p50 {r['hal_cpu_p50_us']:.0f} us, p99 {r['hal_cpu_p99_us']:.0f} us")
     if args.cross_process:
         c = result["cross_process"] = cross_process(args.seconds)
         print(f"cross-process (udp_multicast in a private namespace), {args.seconds:g} s at "
               f"1 kHz: {100 * c['in_time']:.2f} % of {c['cycles']} cycles exchanged within "
               f"1 ms (p50 {c['exchange_p50_us']:.0f} us, p99 {c['exchange_p99_us']:.0f} us), "
-              f"{c['missed_replies']} missed replies, {c['missed']} missed deadlines")
+              f"{c['missed_replies']} missed replies, {c['missed']} missed deadlines; HAL CPU "
+              f"per cycle p50 {c['hal_cpu_p50_us']:.0f} us, p99 {c['hal_cpu_p99_us']:.0f} us")
     if args.json:
         Path(args.json).write_text(json.dumps(result, indent=2) + "\n")
     return 0

@@ -273,3 +273,60 @@ def test_leader_arm_master_reads_the_handle_and_pushes_through_j_transpose():
         host.stop()
         for bus in [*dbus.values(), *hbus.values()]:
             bus.shutdown()
+
+
+def test_device_host_runs_each_period_once_after_the_commands_or_at_the_next_sync():
+    """The plant advances once per SYNC period: as soon as every drive has its next command
+    (so the physics runs while the controller waits), else at the next SYNC. Frames are
+    handed to the host by hand here, so the order is exact."""
+    import threading
+
+    prefix = f"canhost-{next(_channels)}"
+    device_buses = {n: can.Bus(interface="virtual", channel=f"{prefix}-{n}") for n in PAPER.buses}
+    hal_buses = {n: can.Bus(interface="virtual", channel=f"{prefix}-{n}") for n in PAPER.buses}
+    model = load("paper_2dof")
+    plant = SlavePlant(model.clone(), SlaveConfig(friction=NO_FRICTION),
+                       WallConfig(present=False), 1e-3, np.random.default_rng(0))
+    host = CanDeviceHost(PAPER, device_buses, plant, model.joint_names)
+    stop = threading.Event()
+    serving = threading.Thread(target=host.run, args=(stop,), daemon=True)
+    serving.start()
+    hal = CanSlaveHal(NodeConfig(), PAPER, buses=hal_buses, reply_timeout_s=0.1)
+    try:
+        hal.configure()
+        hal.activate()
+        stop.set()
+        serving.join(5.0)
+        assert not serving.is_alive()
+        for bus in device_buses.values():  # what the serving thread left unread
+            while bus.recv(0.0) is not None:
+                pass
+        sync = can.Message(arbitration_id=0x080, data=b"", is_extended_id=False)
+
+        def commands(torques):
+            return [m for drive, t in zip(hal.drives, torques, strict=True)
+                    for m in drive.command_frames(t)]
+
+        for msg in commands([0.0, 0.0]):  # the commands of activation's last SYNC
+            host.handle("drives", msg)
+        steps, t = host.steps, plant.t
+        host.handle("drives", sync)
+        assert host.steps == steps  # the replies go out first; the period waits for commands
+        first, second = commands([1.0, -0.5])
+        host.handle("drives", first)
+        assert host.steps == steps
+        host.handle("drives", second)
+        assert host.steps == steps + 1 and plant.t == pytest.approx(t + 1e-3)
+        host.handle("drives", sync)  # this period's commands never come ...
+        assert host.steps == steps + 1
+        host.handle("drives", sync)  # ... so it runs at the next SYNC, before the drives see it
+        assert host.steps == steps + 2 and plant.t == pytest.approx(t + 2e-3)
+        for msg in commands([0.0, 0.0]):
+            host.handle("drives", msg)
+        assert host.steps == steps + 3
+    finally:
+        stop.set()
+        hal.cleanup()
+        host.stop()
+        for bus in [*device_buses.values(), *hal_buses.values()]:
+            bus.shutdown()

@@ -11,6 +11,7 @@ the same frames when they come back.
 from __future__ import annotations
 
 import collections
+import time
 
 import can
 
@@ -41,6 +42,7 @@ class OwnEchoFilter(can.BusABC):
                 del self._pending[old]
 
     def _recv_internal(self, timeout: float | None):
+        deadline = None if timeout is None else time.monotonic() + timeout
         while True:
             msg = self.inner.recv(timeout)
             if msg is None:
@@ -55,7 +57,8 @@ class OwnEchoFilter(can.BusABC):
                 except ValueError:
                     pass
                 self.echoes_dropped += 1
-                timeout = 0.0
+                if deadline is not None:  # wait on for the rest of the caller's timeout
+                    timeout = max(0.0, deadline - time.monotonic())
                 continue
             return msg, False
 

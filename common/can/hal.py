@@ -253,32 +253,40 @@ class CanSlaveHal(Hal):
             return
         self.unclaimed_frames += 1
 
-    def _answered(self) -> bool:
-        """Every device has sent this cycle's sample (CiA 402: TPDO1 and TPDO2 since the last
-        reading; MIT: a reply since the last command; ATI: both gauge frames since the
-        request)."""
-        for drive in self.drives:
+    def _exchange(self, deadline: float) -> None:
+        """Take frames until all devices answered or ``deadline`` (monotonic s).
+
+        It first takes what every bus holds, then waits in ``recv`` on a bus that still owes a
+        reply (the interface's own wait: a select on SocketCAN and UDP, a condition on
+        ``virtual``), so each reply is taken as soon as it lands rather than at the next poll.
+        Frames on a bus that owes nothing (a late EMCY, say) wait for the next cycle's first
+        pass."""
+        for bus in self.buses.values():
+            msg = bus.recv(0.0)
+            while msg is not None:
+                self._dispatch(msg)
+                msg = bus.recv(0.0)
+        while True:
+            waiting = self._owing_bus()
+            remaining = deadline - time.monotonic()
+            if waiting is None or remaining <= 0.0:
+                return
+            msg = waiting.recv(remaining)
+            if msg is not None:
+                self._dispatch(msg)
+
+    def _owing_bus(self) -> can.BusABC | None:
+        """A bus with a device that has not sent this cycle's sample (None: all answered).
+        A sample is: CiA 402, TPDO1 and TPDO2 since the last reading; MIT, a reply since the
+        last command; ATI, both gauge frames since the request."""
+        for drive, d in zip(self.drives, self.drive_configs, strict=True):
             ready = drive.sample_ready if isinstance(drive, cia402.Cia402Drive) \
                 else drive.reading().fresh
             if not ready:
-                return False
-        return self.sensor is None or self.sensor.reading().fresh
-
-    def _exchange(self, deadline: float) -> None:
-        """Take frames from every bus until all devices answered or ``deadline`` (monotonic s)."""
-        buses = list(self.buses.values())
-        while True:
-            got = False
-            for bus in buses:
-                msg = bus.recv(0.0)
-                while msg is not None:
-                    got = True
-                    self._dispatch(msg)
-                    msg = bus.recv(0.0)
-            if self._answered() or time.monotonic() >= deadline:
-                return
-            if not got:
-                time.sleep(2e-5)
+                return self.buses[d.bus]
+        if self.sensor is not None and not self.sensor.reading().fresh:
+            return self.buses[self.hw.ft_sensor.bus]
+        return None
 
     def _sync_and_collect(self, timeout_s: float) -> None:
         """SYNC the drives, ask the sensor for its sample, and take the replies."""

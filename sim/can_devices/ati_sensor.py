@@ -118,6 +118,7 @@ class AtiSensorEmulator(ThreadedEmulator):
         self.injected_status = 0
         self.requests = 0  # requests on this sensor's ids
         self._ids = {frame_id(base_id, op): op for op in range(16)}
+        self._to_gauges: tuple[tuple, np.ndarray] | None = None  # (for what, matrix)
 
     @property
     def matrix(self) -> np.ndarray:
@@ -131,8 +132,13 @@ class AtiSensorEmulator(ThreadedEmulator):
     def gauges(self) -> tuple[tuple[int, ...], int]:
         """``(gauges g0..g5, status)`` for the present true wrench."""
         wrench = np.asarray(self.wrench_source(), dtype=float)
-        scale = np.array([self.counts_per_force] * 3 + [self.counts_per_torque] * 3, dtype=float)
-        raw = np.linalg.solve(self.matrix, wrench * scale) + self.gauge_offsets
+        key = (self.active, self.counts_per_force, self.counts_per_torque)
+        if self._to_gauges is None or self._to_gauges[0] != key:
+            # F/T counts = matrix @ gauges, so gauges = matrix^-1 @ (wrench * counts per unit)
+            scale = np.array([self.counts_per_force] * 3 + [self.counts_per_torque] * 3,
+                             dtype=float)
+            self._to_gauges = (key, np.linalg.inv(self.matrix) * scale)
+        raw = self._to_gauges[1] @ wrench + self.gauge_offsets
         gauges = np.clip(np.rint(raw), GAUGE_MIN, GAUGE_MAX).astype(int)
         status = self.injected_status
         if np.any(gauges <= GAUGE_MIN) or np.any(gauges >= GAUGE_MAX):

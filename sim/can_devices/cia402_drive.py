@@ -239,6 +239,10 @@ def _error_register_for(code: int) -> int:
     return register
 
 
+# objects whose value is the drive's present state, not what is stored (sub-index 0)
+_LIVE_OBJECTS = frozenset({0x1001, 0x603F, 0x6041, 0x6061, 0x6064, 0x606C, 0x6077})
+
+
 def _wrap_int32(value: float) -> int:
     return ((round(value) - _INT32_MIN) % (1 << 32)) + _INT32_MIN
 
@@ -284,6 +288,7 @@ class EmulatedCia402Drive(ThreadedEmulator):
         self._fault_cause_active = False
         self._pending_rpdos: dict[int, list[tuple[int, int, bytes]]] = {}
         self._raw_cache: dict[tuple[int, int], int] = {}
+        self._rpdo_by_cob_id: dict[int, int] | None = None
         self._variables: dict[tuple[int, int], object] = {}
         self._in_write = False
         self._sync_count = 0
@@ -365,7 +370,7 @@ class EmulatedCia402Drive(ThreadedEmulator):
                 self._on_rpdo(number, data)
 
     def _on_nmt(self, data: bytes) -> None:
-        self._raw_cache.clear()
+        self._invalidate()
         self._on_nmt_command(data)
 
     def _on_nmt_command(self, data: bytes) -> None:
@@ -432,11 +437,13 @@ class EmulatedCia402Drive(ThreadedEmulator):
             logger.exception("emulated drive node %d: SDO request %s", self.node_id, data.hex())
 
     def _rpdo_number(self, can_id: int) -> int | None:
-        for number in range(PDO_COUNT):
-            cob_id = self._raw(0x1400 + number, 1)
-            if not cob_id & PDO_DISABLED and cob_id & 0x7FF == can_id:
-                return number
-        return None
+        if self._rpdo_by_cob_id is None:
+            self._rpdo_by_cob_id = {}
+            for number in range(PDO_COUNT):
+                cob_id = self._raw(0x1400 + number, 1)
+                if not cob_id & PDO_DISABLED:
+                    self._rpdo_by_cob_id.setdefault(cob_id & 0x7FF, number)
+        return self._rpdo_by_cob_id.get(can_id)
 
     def _on_rpdo(self, number: int, data: bytes) -> None:
         if self._nmt is not NmtState.OPERATIONAL:
@@ -553,19 +560,24 @@ class EmulatedCia402Drive(ThreadedEmulator):
     # -- object dictionary -------------------------------------------------------------------
 
     def _raw(self, index: int, subindex: int = 0) -> int:
-        """An object's value. Communication objects (< 0x2000) are cached while OPERATIONAL,
-        where they only change by SDO writes (which clear the cache): reading them through
-        canopen on every frame costs more than the rest of the emulator's cycle."""
-        cacheable = index < 0x2000 and self._nmt is NmtState.OPERATIONAL and not self._in_write
-        if cacheable:
-            value = self._raw_cache.get((index, subindex))
-            if value is not None:
-                return value
+        """An object's value. Stored objects are cached: they change only by writes (SDO or
+        RPDO, which drop them from the cache) and NMT resets (which clear it); reading them
+        through canopen on every frame costs more than the rest of the emulator's cycle. The
+        live objects (:meth:`_on_sdo_read`) are never cached."""
+        key = (index, subindex)
+        value = self._raw_cache.get(key)
+        if value is not None:
+            return value
         obj = self._node.object_dictionary.get_variable(index, subindex)
         value = obj.decode_raw(self._node.get_data(index, subindex))
-        if cacheable:
-            self._raw_cache[(index, subindex)] = value
+        if not self._in_write and not (subindex == 0 and index in _LIVE_OBJECTS):
+            self._raw_cache[key] = value
         return value
+
+    def _invalidate(self) -> None:
+        """Forget every cached value (communication objects or the whole store changed)."""
+        self._raw_cache.clear()
+        self._rpdo_by_cob_id = None
 
     def _object_bytes(self, index: int, subindex: int) -> bytes:
         """An object's bytes for a TPDO: live values encoded directly (the same values an SDO
@@ -588,16 +600,19 @@ class EmulatedCia402Drive(ThreadedEmulator):
 
     def _on_sdo_read(self, index: int, subindex: int, od) -> int | None:
         """Live values, sampled at the last SYNC; None lets canopen use the stored value."""
-        live = {
-            0x1001: self._error_register,
-            0x603F: self._error_code,
-            0x6041: self.statusword,
-            0x6061: self._mode,
-            0x6064: self._position_counts,
-            0x606C: self._velocity_units,
-            0x6077: self._torque_actual_permille,
-        }
-        return live.get(index) if subindex == 0 else None
+        if subindex != 0 or index not in _LIVE_OBJECTS:
+            return None
+        if index == 0x6064:
+            return self._position_counts
+        if index == 0x606C:
+            return self._velocity_units
+        if index == 0x6041:
+            return self.statusword
+        if index == 0x6077:
+            return self._torque_actual_permille
+        if index == 0x6061:
+            return self._mode
+        return self._error_code if index == 0x603F else self._error_register
 
     def _on_sdo_write(self, index: int, subindex: int, od, data: bytes) -> None:
         """The device's checks on a write (SDO or RPDO); raising aborts the SDO transfer."""
@@ -606,8 +621,10 @@ class EmulatedCia402Drive(ThreadedEmulator):
             self._check_write(index, subindex, od, data)
         finally:
             self._in_write = False
-            if index < 0x2000:  # a communication object: the cached values may be stale
-                self._raw_cache.clear()
+            if index < 0x2000:  # a communication object: PDO numbers and mappings may change
+                self._invalidate()
+            else:
+                self._raw_cache.pop((index, subindex), None)
 
     def _check_write(self, index: int, subindex: int, od, data: bytes) -> None:
         value = od.decode_raw(bytes(data))

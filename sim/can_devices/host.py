@@ -9,10 +9,13 @@ devices' wire protocols and have no other door into the plant.
 One thread reads every bus and hands each frame to the emulators of that bus, in order, so
 the physics is deterministic:
 
-- on SYNC (buses with CiA 402 drives) the plant first advances one control period with the
-  torques the drives applied at the previous SYNC, then the drives see the SYNC: they apply
-  their latest RPDO torque and report the new state in their TPDOs (cyclic synchronous
-  torque: the sample is taken at the SYNC);
+- on SYNC (buses with CiA 402 drives) the drives apply their latest RPDO torque and report
+  the plant's state in their TPDOs (cyclic synchronous torque: the sample is taken at the
+  SYNC). The plant then advances one control period with the applied torques as soon as every
+  drive has received its next command (an RPDO after the SYNC), so the physics runs while the
+  controller waits for its next cycle rather than between SYNC and the replies; if some
+  command never comes, it advances at the next SYNC, before the drives see it. Either way the
+  state at SYNC k+1 is the state at SYNC k moved one period by the torques applied at SYNC k;
 - on a robot with MIT motors only, the plant advances when a motor gets its second command
   since the last step (once per cycle, since the HAL commands each motor once per cycle);
 - the F/T sensor answers with the plant's sensor wrench (filtered contact force, bias, noise).
@@ -27,7 +30,6 @@ from __future__ import annotations
 import collections
 import logging
 import threading
-import time
 
 import can
 import numpy as np
@@ -95,6 +97,10 @@ class CanDeviceHost:
         self._emulators: dict[str, list[tuple[_TapBus, object]]] = {n: [] for n in buses}
         self._mit_commands: dict[int, int] = {}
         self._sync_buses = set()
+        self._synced_drives: list[EmulatedCia402Drive] = []
+        self._rpdos_at_sync: list[int] = []
+        self._step_due = False
+        self._synced: set[str] = set()  # buses that had their SYNC since the last step
         order = {name: i for i, name in enumerate(joint_names)}
         for d in hw.drives:
             tap = _TapBus(buses[d.bus])
@@ -103,6 +109,7 @@ class CanDeviceHost:
                 emulator = EmulatedCia402Drive(d.node_id, tap, proxy,
                                                encoder_counts=d.encoder_counts)
                 self._sync_buses.add(d.bus)
+                self._synced_drives.append(emulator)
             else:
                 emulator = MitMotorEmulator(tap, d.node_id, d.model, proxy)
                 self._mit_commands[d.node_id] = 0
@@ -119,27 +126,47 @@ class CanDeviceHost:
     def _step_plant(self) -> None:
         self.plant.step(self.joint_torque.copy())
         self.steps += 1
+        self._step_due = False
+        self._synced.clear()
 
     def handle(self, bus_name: str, msg: can.Message) -> None:
-        """One frame seen on ``bus_name``: advance the plant if due, then the emulators."""
-        if msg.arbitration_id == SYNC_ID and bus_name in self._sync_buses:
-            self._step_plant()
-        elif self._mit_commands and msg.arbitration_id in self._mit_commands and msg.dlc == 8 \
-                and msg.data[:7] != b"\xff" * 7:
+        """One frame seen on ``bus_name``: hand it to the emulators of that bus, and advance
+        the plant when its period is due (module docstring)."""
+        sync_bus = bus_name in self._sync_buses
+        if sync_bus and msg.arbitration_id == SYNC_ID:
+            if bus_name in self._synced:  # the commands of the last cycle never all came
+                self._step_plant()
+            self._feed(bus_name, msg)
+            self._synced.add(bus_name)
+            self._step_due = True
+            self._rpdos_at_sync = [d.counters.rpdos for d in self._synced_drives]
+            return
+        if not self._sync_buses and msg.arbitration_id in self._mit_commands \
+                and msg.dlc == 8 and msg.data[:7] != b"\xff" * 7:
             if self._mit_commands[msg.arbitration_id] >= 1:
                 self._step_plant()
                 for key in self._mit_commands:
                     self._mit_commands[key] = 0
             self._mit_commands[msg.arbitration_id] += 1
+        self._feed(bus_name, msg)
+        if sync_bus and self._step_due and all(
+                d.counters.rpdos > n
+                for d, n in zip(self._synced_drives, self._rpdos_at_sync, strict=True)):
+            self._step_plant()  # every drive has its next command: the period can run now
+
+    def _feed(self, bus_name: str, msg: can.Message) -> None:
         for tap, emulator in self._emulators[bus_name]:
             tap.feed(msg)
             emulator.process(0.0)
 
-    def run(self, stop: threading.Event | None = None, poll_s: float = 5e-5) -> None:
-        """Serve frames until ``stop`` is set (or :meth:`stop` is called); when every bus is
-        quiet it sleeps ``poll_s`` between looks."""
+    def run(self, stop: threading.Event | None = None, poll_s: float = 1e-4) -> None:
+        """Serve frames until ``stop`` is set (or :meth:`stop` is called). When every bus is
+        quiet it waits up to ``poll_s`` in ``recv`` on the bus a cycle starts on (the first
+        SYNC bus, else the first bus), so the cycle's first frame is served as it lands."""
         stop = stop or self._stop
         buses = list(self.buses.items())
+        first = sorted(self._sync_buses)[0] if self._sync_buses else buses[0][0]
+        wake_name, wake_bus = first, self.buses[first]
         while not stop.is_set():
             idle = True
             for name, bus in buses:
@@ -151,7 +178,9 @@ class CanDeviceHost:
                     idle = False
                     self.handle(name, msg)
             if idle:
-                time.sleep(poll_s)
+                msg = wake_bus.recv(poll_s)
+                if msg is not None:
+                    self.handle(wake_name, msg)
 
     def start_thread(self) -> CanDeviceHost:
         def target():
