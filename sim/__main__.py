@@ -42,11 +42,40 @@ def _demo(args: argparse.Namespace) -> int:
     if not 0.5 <= args.duration <= 600:
         print("error: --duration must be in [0.5, 600] s", file=sys.stderr)
         return 2
+    if args.slave_hal == "can":
+        from common.can import netns
+        from common.can.hardware import HardwareConfigError, load_hardware
+
+        hardware = args.hardware or str(demo.DEFAULT_CAN_HARDWARE)
+        try:
+            hw = load_hardware(hardware)
+        except HardwareConfigError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        multicast = any(b.interface == "udp_multicast" for b in hw.buses.values())
+        if multicast and not netns.loopback_only():
+            # udp_multicast never meets a real network: run this command again in a private
+            # namespace (root or CAP_SYS_ADMIN), or say how
+            reason = netns.unavailable_reason()
+            if reason:
+                print(f"error: {hardware} uses udp_multicast, which twoport runs only in a "
+                      f"private network namespace, and none can be made here: {reason}",
+                      file=sys.stderr)
+                return 2
+            import subprocess
+
+            argv = [sys.executable, "-m", "sim", *args.argv]
+            return subprocess.run(netns.command_in_private_namespace(argv)).returncode
+    elif args.hardware:
+        print("error: --hardware goes with --slave-hal can", file=sys.stderr)
+        return 2
     try:
         rt = ["--realtime-priority", "50", "--cpu"]
         summary = demo.run_demo(args.duration, Path(args.out),
                                 extra_slave=rt + ["1"] if args.realtime else None,
-                                extra_master=rt + ["0"] if args.realtime else None)
+                                extra_master=rt + ["0"] if args.realtime else None,
+                                slave_hal=args.slave_hal, hardware=args.hardware,
+                                config=args.config)
     except RuntimeError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
@@ -100,7 +129,10 @@ def _can_devices(args: argparse.Namespace) -> int:
         print(f"error: cannot open bus {name!r} ({bus_config.interface} {bus_config.channel}):"
               f" {exc}", file=sys.stderr)
         return 2
-    host = CanDeviceHost(hw, buses, plant, model.joint_names)
+    capacity = 0
+    if args.record:
+        capacity = round((args.duration or 600.0) / node.control.period) + 1000
+    host = CanDeviceHost(hw, buses, plant, model.joint_names, record_capacity=capacity)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
@@ -113,8 +145,12 @@ def _can_devices(args: argparse.Namespace) -> int:
     try:
         host.run(stop)
     finally:
+        host.stop()
         for bus in buses.values():
             bus.shutdown()
+    if args.record:
+        host.save_record(args.record)
+        print(f"wrote {args.record}", flush=True)
     print(f"can-devices stopped after {host.steps} plant periods", flush=True)
     return 0
 
@@ -141,6 +177,15 @@ def main(argv: list[str] | None = None) -> int:
     demo.add_argument("--realtime", action="store_true",
                       help="run both loops SCHED_FIFO 50, pinned to CPUs 1 and 0 (needs root or "
                       "CAP_SYS_NICE; warns and goes on without)")
+    demo.add_argument("--slave-hal", choices=["sim", "can"], default="sim",
+                      help="the slave's backend: the simulated plant (sim), or the CAN HAL "
+                      "against `python -m sim can-devices` (can; its udp_multicast hardware "
+                      "file runs in a private network namespace, made here as root)")
+    demo.add_argument("--hardware", metavar="FILE",
+                      help="hardware file for --slave-hal can (default: "
+                      "sim/hardware/paper_2dof_udp.toml)")
+    demo.add_argument("--config", metavar="FILE",
+                      help="node config (TOML) for every process, e.g. [control] period")
     demo.set_defaults(func=_demo)
     dev = sub.add_parser("can-devices", help="emulate the slave's CAN devices (drives, F/T "
                          "sensor) on the buses of a hardware file, backed by the plant")
@@ -148,8 +193,11 @@ def main(argv: list[str] | None = None) -> int:
     dev.add_argument("--config", help="node config (TOML) with the [sim] scenario")
     dev.add_argument("--environment", default="aluminum", help="environment preset")
     dev.add_argument("--duration", type=float, help="stop after S seconds (> 0)")
+    dev.add_argument("--record", metavar="FILE", help="save the plant's ground truth at each "
+                     "sample (.npz) at exit (the first 600 s, or --duration)")
     dev.set_defaults(func=_can_devices)
     args = parser.parse_args(argv)
+    args.argv = list(sys.argv[1:] if argv is None else argv)
     if getattr(args, "jobs", 1) < 1:
         parser.error("--jobs must be >= 1")
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")

@@ -30,7 +30,10 @@ from sim.experiments import compute_metrics, json_safe  # noqa: F401 - re-export
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["free_port", "start_process", "run_demo", "analyze"]
+__all__ = ["free_port", "start_process", "run_demo", "analyze", "DEFAULT_CAN_HARDWARE"]
+
+# the paper robot's drives and sensor on udp_multicast (private namespaces only)
+DEFAULT_CAN_HARDWARE = Path(__file__).resolve().parent / "hardware" / "paper_2dof_udp.toml"
 
 
 def free_port() -> int:
@@ -64,10 +67,21 @@ def _percentiles(values: np.ndarray, scale: float = 1e-3) -> dict:
             "p99": float(np.percentile(v, 99)), "max": float(v.max())}
 
 
-def analyze(slave_npz: Path, master_npz: Path, duration: float) -> dict:
-    """The demo summary from the two recordings (module docstring)."""
+def analyze(slave_npz: Path, master_npz: Path, duration: float,
+            truth_npz: Path | None = None) -> dict:
+    """The demo summary from the two recordings (module docstring). ``truth_npz`` is the
+    device emulators' ground truth (``python -m sim can-devices --record``), for a slave on
+    ``--hal can`` whose own recording has none: it is taken at the slave's cycle times."""
     s = dict(np.load(slave_npz, allow_pickle=False))
     m = dict(np.load(master_npz, allow_pickle=False))
+    if truth_npz is not None:
+        truth = dict(np.load(truth_npz, allow_pickle=False))
+        if truth["t_ns"].size < 2:
+            raise RuntimeError("the device emulators recorded no plant samples")
+        for key in ("F_e_true", "x_true"):
+            s[key] = np.column_stack([np.interp(s["t_ns"], truth["t_ns"], truth[key][:, i])
+                                      for i in range(truth[key].shape[1])])
+        s["meta_wall_x"] = truth["meta_wall_x"]
     engaged = np.flatnonzero(s["state"] == 1)
     if engaged.size == 0:
         raise RuntimeError("the slave never engaged")
@@ -108,6 +122,8 @@ def analyze(slave_npz: Path, master_npz: Path, duration: float) -> dict:
         "architecture": "position-position",
         "mbfc": True,
         "environment": "aluminum",
+        "slave_hal": "sim" if truth_npz is None else "can",
+        "period_s": float(slave_loop["period_us"]) * 1e-6,
         "duration_s": float(t_s[-1]),
         "force_tracking_ratio": metrics["force_tracking_ratio"],
         "rms_position_error_mm": metrics["rms_position_error_mm"],
@@ -123,6 +139,7 @@ def analyze(slave_npz: Path, master_npz: Path, duration: float) -> dict:
                        "slave_to_master": _percentiles(m["oneway_ns"])},
         "messages": {"slave_received": slave_status["messages"],
                      "master_received": master_status["messages"]},
+        "slave_hal_status": slave_status["hal"],
         "supervisor_events": slave_status["supervisor"]["transitions"],
         "passivity": slave_status["supervisor"]["passivity"],
         "_traces": {"t": t_s, "F_e": F_e, "neg_F_cm": neg_F_cm, "x_s": x_s_true[:, 0] -
@@ -152,7 +169,8 @@ def plot(summary: dict, path: Path) -> None:
     ax2.set_xlabel("time since engagement (s)")
     ax2.legend(loc="lower left")
     ax2.grid(alpha=0.3)
-    fig.suptitle("Two processes over Zenoh: position-position + MBFC, aluminum")
+    where = " (slave on CAN, emulated devices)" if summary.get("slave_hal") == "can" else ""
+    fig.suptitle(f"Two processes over Zenoh{where}: position-position + MBFC, aluminum")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -163,7 +181,8 @@ def format_summary(summary: dict) -> str:
     rtt = summary["rtt_us"]["slave"]
     msgs = summary["messages"]
     lines = [
-        "Impact demo: master and slave processes over Zenoh (loopback), PP + MBFC, aluminum",
+        "Impact demo: master and slave processes over Zenoh (loopback), PP + MBFC, aluminum"
+        + (", slave on CAN (emulated devices)" if summary.get("slave_hal") == "can" else ""),
         f"  force tracking F_e/F_h (last 1 s)  {summary['force_tracking_ratio']:.3f}",
         f"  RMS position error (last 2.5 s)    {summary['rms_position_error_mm']:.2f} mm",
         f"  contact stable                     {'yes' if summary['contact_stable'] else 'NO'}"
@@ -184,6 +203,11 @@ def format_summary(summary: dict) -> str:
         lines.append(f"  {name} received: {c['accepted']} accepted, {c['superseded']} superseded "
                      f"by a newer one before the poll, {c['lost_in_transit']} lost in transit, "
                      f"{rejected} rejected")
+    if summary.get("slave_hal") == "can":
+        hal = summary["slave_hal_status"]
+        lines.append(f"  CAN HAL: {hal.get('missed_replies', 0)} missed replies, "
+                     f"{hal.get('send_errors', 0)} send errors, {hal.get('error_frames', 0)} "
+                     f"error frames, {hal.get('unclaimed_frames', 0)} unclaimed frames")
     lines.append("  supervisor events:")
     for tr in summary["supervisor_events"]:
         lines.append(f"    {tr['from']} -> {tr['to']}: {tr['reason']}")
@@ -191,39 +215,70 @@ def format_summary(summary: dict) -> str:
 
 
 def run_demo(duration: float = 5.0, out: Path | None = None, port: int | None = None,
-             extra_slave: list[str] | None = None, extra_master: list[str] | None = None
-             ) -> dict:
+             extra_slave: list[str] | None = None, extra_master: list[str] | None = None,
+             slave_hal: str = "sim", hardware: str | Path | None = None,
+             config: str | Path | None = None) -> dict:
+    """Run the two processes (and, with ``slave_hal="can"``, ``python -m sim can-devices`` on
+    the buses of ``hardware``) and return :func:`analyze`'s summary. ``config`` is a node
+    config for every process. A ``udp_multicast`` hardware file needs a private network
+    namespace (:mod:`common.can.netns`): the caller must already be in one."""
+    if slave_hal not in ("sim", "can"):
+        raise ValueError(f"slave_hal must be 'sim' or 'can', got {slave_hal!r}")
     port = port or free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
+    common = ["--config", str(config)] if config else []
+    hardware = str(hardware or DEFAULT_CAN_HARDWARE)
     with tempfile.TemporaryDirectory(prefix="twoport-demo-") as tmp:
         tmp = Path(tmp)
         slave_rec, master_rec = tmp / "slave.npz", tmp / "master.npz"
         slave_log, master_log = tmp / "slave.log", tmp / "master.log"
-        slave = start_process("slave", ["--hal", "sim", "--environment", "aluminum",
-                                        "--listen", endpoint, "--duration",
-                                        str(duration + 2.5), "--record", str(slave_rec),
-                                        *(extra_slave or [])], slave_log)
+        devices_rec, devices_log = tmp / "devices.npz", tmp / "devices.log"
+        procs: list[subprocess.Popen] = []
         try:
+            if slave_hal == "can":
+                devices = start_process("sim", ["can-devices", "--hardware", hardware,
+                                                "--environment", "aluminum", "--duration",
+                                                str(duration + 40.0), "--record",
+                                                str(devices_rec), *common], devices_log)
+                procs.append(devices)
+                if not wait_for_line(devices_log, "can-devices up", 30.0):
+                    raise RuntimeError("the CAN device emulators did not start:\n"
+                                       + devices_log.read_text())
+                hal_args = ["--hal", "can", "--hardware", hardware]
+            else:
+                hal_args = ["--hal", "sim", "--environment", "aluminum"]
+            slave = start_process("slave", [*hal_args, "--listen", endpoint, "--duration",
+                                            str(duration + 2.5), "--record", str(slave_rec),
+                                            *common, *(extra_slave or [])], slave_log)
+            procs.append(slave)
             if not wait_for_line(slave_log, "slave up", 30.0):
                 raise RuntimeError("the slave did not start:\n" + slave_log.read_text())
             master = start_process("master", ["--hal", "sim", "--connect", endpoint,
                                               "--duration", str(duration + 1.0), "--record",
-                                              str(master_rec), *(extra_master or [])],
-                                   master_log)
+                                              str(master_rec), *common,
+                                              *(extra_master or [])], master_log)
+            procs.append(master)
             master.wait(timeout=duration + 60)
             slave.wait(timeout=duration + 60)
         finally:
-            for proc in (slave,):
+            for proc in reversed(procs):
                 if proc.poll() is None:
                     proc.terminate()
-                    proc.wait(timeout=5)
+                    proc.wait(timeout=10)
         if slave.returncode != 0 or master.returncode != 0:
             raise RuntimeError(f"slave exited {slave.returncode}, master {master.returncode}:\n"
                                + slave_log.read_text()[-2000:] + master_log.read_text()[-2000:])
-        summary = analyze(slave_rec, master_rec, duration)
+        truth = None
+        if slave_hal == "can":
+            if not devices_rec.exists():
+                raise RuntimeError("the CAN device emulators wrote no recording:\n"
+                                   + devices_log.read_text()[-2000:])
+            truth = devices_rec
+        summary = analyze(slave_rec, master_rec, duration, truth)
         if out is not None:
             out.mkdir(parents=True, exist_ok=True)
             plot(summary, out / "demo_impact.png")
-            for f in (slave_rec, master_rec, slave_log, master_log):
-                (out / f.name).write_bytes(f.read_bytes())
+            for f in (slave_rec, master_rec, slave_log, master_log, devices_rec, devices_log):
+                if f.exists():
+                    (out / f.name).write_bytes(f.read_bytes())
     return summary

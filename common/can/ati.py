@@ -503,6 +503,11 @@ class AtiFtSensor:
                          msg.arbitration_id, data.hex(" "))
         return True
 
+    @property
+    def sample_ready(self) -> bool:
+        """Both gauge frames of this cycle's request arrived (``reading().fresh``, cheaply)."""
+        return self._fresh
+
     def reading(self) -> FtReading:
         """The newest sample (see :class:`FtReading`)."""
         gauges = self._gauges

@@ -62,6 +62,10 @@ class OwnEchoFilter(can.BusABC):
                 continue
             return msg, False
 
+    def fileno(self) -> int:
+        """The inner bus's descriptor (for ``select``); its own echoes wake a waiter too."""
+        return self.inner.fileno()
+
     def shutdown(self) -> None:
         try:
             self.inner.shutdown()

@@ -284,7 +284,7 @@ class CanSlaveHal(Hal):
                 else drive.reading().fresh
             if not ready:
                 return self.buses[d.bus]
-        if self.sensor is not None and not self.sensor.reading().fresh:
+        if self.sensor is not None and not self.sensor.sample_ready:
             return self.buses[self.hw.ft_sensor.bus]
         return None
 

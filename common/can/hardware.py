@@ -91,9 +91,19 @@ class BusConfig:
     options: tuple[tuple[str, object], ...] = ()  # extra python-can keyword arguments
 
     def open(self) -> can.BusABC:  # noqa: F821 - python-can imported lazily
-        """Open this bus with python-can (``udp_multicast`` without its own echoes)."""
+        """Open this bus with python-can (``udp_multicast`` without its own echoes, and only
+        inside a private network namespace: :mod:`common.can.netns`).
+
+        Raises:
+            OSError: ``udp_multicast`` outside a loopback-only namespace, or the interface's
+                own errors; ``can.CanError``, ``ValueError``, ``ImportError`` from python-can.
+        """
         import can
 
+        if self.interface == "udp_multicast":
+            from common.can.netns import require_loopback_only
+
+            require_loopback_only(f"bus {self.name!r} (udp_multicast)")
         bus = can.Bus(interface=self.interface, channel=self.channel, bitrate=self.bitrate,
                       **dict(self.options))
         if self.interface == "udp_multicast":

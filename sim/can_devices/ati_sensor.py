@@ -151,6 +151,9 @@ class AtiSensorEmulator(ThreadedEmulator):
     def thread_name(self) -> str:
         return f"ati-emulator-{self.base_id:#x}"
 
+    def accepts(self, can_id: int) -> bool:
+        return can_id in self._ids
+
     def handle(self, msg: can.Message) -> bool:
         """Answer one request as the device does; True if it was on this sensor's ids."""
         if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:

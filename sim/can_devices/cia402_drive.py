@@ -239,6 +239,8 @@ def _error_register_for(code: int) -> int:
     return register
 
 
+# application objects whose writes the device checks (_check_write)
+_CHECKED_ON_WRITE = frozenset({0x6060, 0x6076})
 # objects whose value is the drive's present state, not what is stored (sub-index 0)
 _LIVE_OBJECTS = frozenset({0x1001, 0x603F, 0x6041, 0x6061, 0x6064, 0x606C, 0x6077})
 
@@ -289,6 +291,7 @@ class EmulatedCia402Drive(ThreadedEmulator):
         self._pending_rpdos: dict[int, list[tuple[int, int, bytes]]] = {}
         self._raw_cache: dict[tuple[int, int], int] = {}
         self._rpdo_by_cob_id: dict[int, int] | None = None
+        self._tpdo_layout: list[tuple[int, int, list[tuple[int, int]]]] | None = None
         self._variables: dict[tuple[int, int], object] = {}
         self._in_write = False
         self._sync_count = 0
@@ -333,6 +336,14 @@ class EmulatedCia402Drive(ThreadedEmulator):
 
     def thread_name(self) -> str:
         return f"emulated-cia402-node{self.node_id}"
+
+    def accepts(self, can_id: int) -> bool:
+        """Whether a frame with this identifier is for this drive (NMT, SYNC, its SDO
+        requests, its RPDOs): a host with several devices on a bus hands it only those."""
+        with self._lock:
+            return (can_id in (NMT_COB_ID, SDO_RX_BASE + self.node_id)
+                    or can_id == self._raw(0x1005) & 0x7FF
+                    or self._rpdo_number(can_id) is not None)
 
     def process(self, timeout: float = 0.0) -> int:
         """Handle injected faults and every frame waiting on the bus, waiting up to ``timeout``
@@ -466,8 +477,15 @@ class EmulatedCia402Drive(ThreadedEmulator):
             self._apply_rpdo(values)
 
     def _apply_rpdo(self, values: list[tuple[int, int, bytes]]) -> None:
+        store = self._node.data_store
         for index, subindex, chunk in values:
-            self._node.set_data(index, subindex, chunk)
+            if index >= 0x2000 and index not in _CHECKED_ON_WRITE:
+                # no device check applies (and the mapping was checked): store it as canopen
+                # would, without its per-write lookups and callbacks
+                store.setdefault(index, {})[subindex] = bytes(chunk)
+                self._raw_cache.pop((index, subindex), None)
+            else:
+                self._node.set_data(index, subindex, chunk)
 
     def _on_sync(self, data: bytes) -> None:
         if len(data) > 1:
@@ -490,20 +508,27 @@ class EmulatedCia402Drive(ThreadedEmulator):
         units = velocity / _TWO_PI * self.velocity_units_per_rps
         self._velocity_units = int(min(max(round(units), _INT32_MIN), _INT32_MAX))
 
+    def _tpdos(self) -> list[tuple[int, int, list[tuple[int, int]]]]:
+        """The valid TPDOs as ``(COB-ID, transmission type, mapped objects)``; kept until the
+        communication objects change."""
+        if self._tpdo_layout is None:
+            layout = []
+            for number in range(PDO_COUNT):
+                cob_id = self._raw(0x1800 + number, 1)
+                mapping = self._mapping(0x1A00 + number)
+                if cob_id & PDO_DISABLED or not mapping:
+                    continue
+                layout.append((cob_id & 0x7FF, self._raw(0x1800 + number, 2),
+                               [(index, subindex) for index, subindex, _ in mapping]))
+            self._tpdo_layout = layout
+        return self._tpdo_layout
+
     def _send_tpdos(self) -> None:
-        for number in range(PDO_COUNT):
-            cob_id = self._raw(0x1800 + number, 1)
-            if cob_id & PDO_DISABLED:
-                continue
-            transmission = self._raw(0x1800 + number, 2)
+        for cob_id, transmission, objects in self._tpdos():
             if transmission != 0 and self._sync_count % transmission:
                 continue
-            mapping = self._mapping(0x1A00 + number)
-            if not mapping:
-                continue
-            data = b"".join(self._object_bytes(index, subindex)
-                            for index, subindex, _ in mapping)
-            self._send(cob_id & 0x7FF, data)
+            data = b"".join(self._object_bytes(index, subindex) for index, subindex in objects)
+            self._send(cob_id, data)
             self.counters.tpdos += 1
 
     def _step_power_state(self) -> None:
@@ -535,6 +560,8 @@ class EmulatedCia402Drive(ThreadedEmulator):
     # -- faults ------------------------------------------------------------------------------
 
     def _apply_injections(self) -> None:
+        if self._injections.empty():
+            return
         while True:
             try:
                 kind, code, vendor = self._injections.get_nowait()
@@ -578,6 +605,7 @@ class EmulatedCia402Drive(ThreadedEmulator):
         """Forget every cached value (communication objects or the whole store changed)."""
         self._raw_cache.clear()
         self._rpdo_by_cob_id = None
+        self._tpdo_layout = None
 
     def _object_bytes(self, index: int, subindex: int) -> bytes:
         """An object's bytes for a TPDO: live values encoded directly (the same values an SDO

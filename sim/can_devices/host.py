@@ -29,12 +29,15 @@ from __future__ import annotations
 
 import collections
 import logging
+import select
 import threading
+import time
 
 import can
 import numpy as np
 
 from common.can.hardware import DriveConfig, HardwareConfig
+from common.recording import Recorder
 from sim.can_devices.ati_sensor import AtiSensorEmulator
 from sim.can_devices.cia402_drive import EmulatedCia402Drive
 from sim.can_devices.mit_motor import MitMotorEmulator
@@ -86,12 +89,29 @@ class _JointProxy:
         return float(angle), float(plant.v[self.index] * c.gear_ratio * c.direction)
 
 
+def _file_descriptors(buses: list[can.BusABC]) -> list[int]:
+    """Every bus's file descriptor, or [] if one of them has none."""
+    fds = []
+    for bus in buses:
+        try:
+            fd = bus.fileno()
+        except (NotImplementedError, AttributeError, OSError):
+            return []
+        if not isinstance(fd, int) or fd < 0:
+            return []
+        fds.append(fd)
+    return fds
+
+
 class CanDeviceHost:
     """Emulated devices of ``hw`` on ``buses`` (by bus name), moving ``plant``."""
 
     def __init__(self, hw: HardwareConfig, buses: dict[str, can.BusABC], plant: SlavePlant,
-                 joint_names: list[str]):
+                 joint_names: list[str], record_capacity: int = 0):
         self.hw, self.buses, self.plant = hw, buses, plant
+        # ground truth at each sample instant (SYNC, or an MIT step), for plots and analysis
+        self.recorder = Recorder(record_capacity, {"t_ns": (), "F_e_true": (3,),
+                                                   "x_true": (3,)}) if record_capacity else None
         self.joint_torque = np.zeros(plant.n)
         self.steps = 0
         self._emulators: dict[str, list[tuple[_TapBus, object]]] = {n: [] for n in buses}
@@ -136,6 +156,8 @@ class CanDeviceHost:
         if sync_bus and msg.arbitration_id == SYNC_ID:
             if bus_name in self._synced:  # the commands of the last cycle never all came
                 self._step_plant()
+            if not self._synced:
+                self._record()
             self._feed(bus_name, msg)
             self._synced.add(bus_name)
             self._step_due = True
@@ -145,6 +167,7 @@ class CanDeviceHost:
                 and msg.dlc == 8 and msg.data[:7] != b"\xff" * 7:
             if self._mit_commands[msg.arbitration_id] >= 1:
                 self._step_plant()
+                self._record()
                 for key in self._mit_commands:
                     self._mit_commands[key] = 0
             self._mit_commands[msg.arbitration_id] += 1
@@ -154,17 +177,37 @@ class CanDeviceHost:
                 for d, n in zip(self._synced_drives, self._rpdos_at_sync, strict=True)):
             self._step_plant()  # every drive has its next command: the period can run now
 
-    def _feed(self, bus_name: str, msg: can.Message) -> None:
-        for tap, emulator in self._emulators[bus_name]:
-            tap.feed(msg)
-            emulator.process(0.0)
+    def _record(self) -> None:
+        if self.recorder is not None:
+            truth = self.plant.truth
+            self.recorder.add(t_ns=time.monotonic_ns(), F_e_true=truth.F_e_world,
+                              x_true=truth.tool_position)
 
-    def run(self, stop: threading.Event | None = None, poll_s: float = 1e-4) -> None:
-        """Serve frames until ``stop`` is set (or :meth:`stop` is called). When every bus is
-        quiet it waits up to ``poll_s`` in ``recv`` on the bus a cycle starts on (the first
-        SYNC bus, else the first bus), so the cycle's first frame is served as it lands."""
+    def save_record(self, path: str) -> None:
+        """Write the ground-truth recording (``.npz``: ``t_ns`` on this host's monotonic clock,
+        ``F_e_true``, ``x_true``, and ``meta_wall_x``)."""
+        if self.recorder is None:
+            raise RuntimeError("this host was made without record_capacity")
+        wall = self.plant.wall
+        self.recorder.save(path, wall_x=wall.x_wall if wall.present else float("nan"))
+
+    def _feed(self, bus_name: str, msg: can.Message) -> None:
+        can_id = msg.arbitration_id
+        for tap, emulator in self._emulators[bus_name]:
+            if msg.is_error_frame or emulator.accepts(can_id):
+                tap.feed(msg)
+                emulator.process(0.0)
+
+    def run(self, stop: threading.Event | None = None, poll_s: float = 1e-3) -> None:
+        """Serve frames until ``stop`` is set (or :meth:`stop` is called).
+
+        When every bus is quiet it waits for the next frame: in ``select`` on all the buses
+        when each has a file descriptor (SocketCAN, UDP), else in ``recv`` on the bus a cycle
+        starts on (the first SYNC bus, else the first bus; ``virtual`` has no descriptor), up
+        to ``poll_s`` at a time, so the cycle's first frame is served as it lands."""
         stop = stop or self._stop
         buses = list(self.buses.items())
+        fds = _file_descriptors([bus for _, bus in buses])
         first = sorted(self._sync_buses)[0] if self._sync_buses else buses[0][0]
         wake_name, wake_bus = first, self.buses[first]
         while not stop.is_set():
@@ -177,7 +220,11 @@ class CanDeviceHost:
                         break
                     idle = False
                     self.handle(name, msg)
-            if idle:
+            if not idle:
+                continue
+            if fds:
+                select.select(fds, [], [], 50 * poll_s)
+            else:
                 msg = wake_bus.recv(poll_s)
                 if msg is not None:
                     self.handle(wake_name, msg)

@@ -21,6 +21,11 @@ class ThreadedEmulator:
     def thread_name(self) -> str:
         return type(self).__name__
 
+    def accepts(self, can_id: int) -> bool:
+        """Whether a frame with this identifier may be for this device (a host with several
+        devices on one bus hands each only its frames); by default every frame."""
+        return True
+
     def process(self, timeout: float = 0.0) -> int:
         """Wait up to ``timeout`` s for a frame, then handle it and every frame already queued.
 
