@@ -102,13 +102,18 @@ CLIENT = textwrap.dedent("""
 
 
 def cross_process(seconds: float) -> dict:
+    from common.can import netns
+
+    reason = netns.unavailable_reason()
+    if reason:
+        raise SystemExit(f"--cross-process needs a private network namespace: {reason}")
     hw = ROOT / "sim" / "hardware" / "paper_2dof_udp.toml"
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         (tmp / "client.py").write_text(CLIENT.format(hw=str(hw), seconds=seconds))
         (tmp / "run.sh").write_text(textwrap.dedent(f"""
             set -e
-            ip link set lo up; ip link set lo multicast on; ip route add 224.0.0.0/4 dev lo
+            {netns.SETUP}
             cd {ROOT}
             {sys.executable} -m sim can-devices --hardware {hw} --environment free \\
                 > {tmp}/devices.log 2>&1 &

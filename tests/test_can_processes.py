@@ -10,7 +10,6 @@
 from __future__ import annotations
 
 import json
-import shutil
 import subprocess
 import sys
 import textwrap
@@ -18,22 +17,13 @@ from pathlib import Path
 
 import pytest
 
+from common.can import netns
+
 ROOT = Path(__file__).resolve().parents[1]
 HW_UDP = ROOT / "sim" / "hardware" / "paper_2dof_udp.toml"
 
 
-def namespaces_available() -> str:
-    """Empty if a private network namespace can be made here, else the reason."""
-    if shutil.which("unshare") is None or shutil.which("ip") is None:
-        return "unshare or ip (iproute2) not installed"
-    probe = subprocess.run(["unshare", "-n", "sh", "-c", "ip link set lo up"],
-                           capture_output=True, text=True, timeout=20)
-    if probe.returncode != 0:
-        return f"cannot create a network namespace: {probe.stderr.strip()}"
-    return ""
-
-
-NETNS_REASON = namespaces_available()
+NETNS_REASON = netns.unavailable_reason()
 
 CLIENT = textwrap.dedent("""
     import json, time
@@ -68,9 +58,7 @@ def test_can_hal_and_emulators_in_separate_processes_over_udp_multicast(tmp_path
     script = tmp_path / "run.sh"
     script.write_text(textwrap.dedent(f"""
         set -e
-        ip link set lo up
-        ip link set lo multicast on
-        ip route add 224.0.0.0/4 dev lo
+        {netns.SETUP}
         cd {ROOT}
         {sys.executable} -m sim can-devices --hardware {HW_UDP} --environment free \\
             --duration 30 > {tmp_path}/devices.log 2>&1 &
@@ -92,6 +80,50 @@ def test_can_hal_and_emulators_in_separate_processes_over_udp_multicast(tmp_path
     # +2 / -1 N m (above the breakaway torques) through the drives: joint 1 up, joint 2 down
     assert out["dq"][0] > 0.005 and out["dq"][1] < -0.005
     assert "plant periods" in (tmp_path / "devices.log").read_text()
+
+
+@pytest.mark.skipif(bool(NETNS_REASON), reason=NETNS_REASON or "namespaces available")
+def test_slave_process_on_can_closes_the_teleoperation_loop_like_the_sim_hal(tmp_path):
+    """``python -m sim demo --slave-hal can``: ``python -m slave --hal can`` against
+    ``python -m sim can-devices`` (udp_multicast, in the private namespace the demo makes),
+    with ``python -m master --hal sim`` over Zenoh. The impact experiment through CAN frames:
+    the operator's 4 N reaches the aluminum block (PP + MBFC tracks as with the sim HAL, whose
+    demo gives 0.99-1.00), the slave 2-port stays passive, no HAL fault.
+
+    Not asserted: ``contact_stable``. The emulated plant advances one period per SYNC, and on a
+    shared 2-CPU machine the slave loop runs below 1 kHz (600-700 Hz here), so the slave's world
+    runs slower than the master's and the approach differs from run to run: some runs bounce
+    once more after the first touch (which the metric counts), before settling."""
+    summary_path = tmp_path / "summary.json"
+    result = subprocess.run(
+        [sys.executable, "-m", "sim", "demo", "--slave-hal", "can", "--duration", "4",
+         "--out", str(tmp_path / "out"), "--json", str(summary_path)],
+        cwd=ROOT, capture_output=True, text=True, timeout=240)
+    assert result.returncode == 0, result.stdout + result.stderr
+    summary = json.loads(summary_path.read_text())
+    assert summary["slave_hal"] == "can"
+    assert not [e for e in summary["supervisor_events"] if e["to"] == "fault"], \
+        summary["supervisor_events"]
+    assert summary["steady_operator_force_N"] == pytest.approx(4.0, abs=0.3)
+    assert summary["force_tracking_ratio"] == pytest.approx(1.0, abs=0.05)
+    assert summary["steady_contact_force_N"] == pytest.approx(4.0, abs=0.3)
+    assert summary["min_slave_port_energy_J"] > -0.01  # eq. 5: the slave port gave out nothing
+    hal = summary["slave_hal_status"]
+    cycles = summary["slave_loop"]["cycles"]
+    assert hal["missed_replies"] < 0.05 * 3 * cycles  # of 3 devices per cycle
+    assert hal["send_errors"] == 0
+
+
+def test_udp_multicast_is_refused_outside_a_private_namespace():
+    """Multicast must not reach a real network: this namespace has more than ``lo``, so
+    opening the udp_multicast hardware file is refused, with the way out."""
+    from common.can.hardware import load_hardware
+
+    if netns.loopback_only():
+        pytest.skip("this test runs in a loopback-only namespace already")
+    bus = load_hardware(HW_UDP).buses["drives"]
+    with pytest.raises(OSError, match="private network namespace"):
+        bus.open()
 
 
 @pytest.mark.skipif(not Path("/sys/class/net/vcan0").exists(),
