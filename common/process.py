@@ -40,6 +40,9 @@ def build_parser(side: str) -> argparse.ArgumentParser:
     parser.add_argument("--hal", required=True, choices=hal_registry.backend_names(side),
                         help="hardware backend")
     parser.add_argument("--config", metavar="FILE", help="node config (TOML); [sim] for --hal sim")
+    parser.add_argument("--hardware", metavar="FILE",
+                        help="--hal can: hardware description (buses, drives"
+                        + (", F/T sensor)" if side == "slave" else ", [leader])"))
     parser.add_argument("--robot", help="robot name (model and key namespace teleop/<robot>/)")
     parser.add_argument("--duration", type=positive, metavar="S", help="stop after S seconds")
     parser.add_argument("--record", metavar="FILE", help="save per-cycle data (.npz) at exit")
@@ -83,6 +86,10 @@ def run(side: str, node_class, argv: list[str] | None = None, add_arguments=None
     kwargs = {"node": config}
     if args.hal == "sim":
         kwargs["scenario"] = sim_scenario
+        if args.hardware:
+            parser.error("--hardware goes with --hal can")
+    elif args.hal == "can":
+        kwargs["hardware"] = args.hardware
     if hal_arguments is not None:
         kwargs.update(hal_arguments(args))
     try:

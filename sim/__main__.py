@@ -106,6 +106,10 @@ def _can_devices(args: argparse.Namespace) -> int:
     if args.duration is not None and not args.duration > 0:
         print("error: --duration must be > 0", file=sys.stderr)
         return 2
+    if args.hand_force is not None and not (
+            all(np.isfinite(args.hand_force)) and np.linalg.norm(args.hand_force) <= 50.0):
+        print("error: --hand-force must be finite, at most 50 N", file=sys.stderr)
+        return 2
     try:
         hw = load_hardware(args.hardware)
         node, sim_overrides = load_node_config(args.config)
@@ -132,7 +136,8 @@ def _can_devices(args: argparse.Namespace) -> int:
     capacity = 0
     if args.record:
         capacity = round((args.duration or 600.0) / node.control.period) + 1000
-    host = CanDeviceHost(hw, buses, plant, model.joint_names, record_capacity=capacity)
+    host = CanDeviceHost(hw, buses, plant, model.joint_names, record_capacity=capacity,
+                         hand_force=args.hand_force)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
@@ -193,6 +198,9 @@ def main(argv: list[str] | None = None) -> int:
     dev.add_argument("--config", help="node config (TOML) with the [sim] scenario")
     dev.add_argument("--environment", default="aluminum", help="environment preset")
     dev.add_argument("--duration", type=float, help="stop after S seconds (> 0)")
+    dev.add_argument("--hand-force", type=float, nargs=3, metavar=("FX", "FY", "FZ"),
+                     help="a constant hand force on the tool (N, world): an operator on an "
+                     "emulated leader arm")
     dev.add_argument("--record", metavar="FILE", help="save the plant's ground truth at each "
                      "sample (.npz) at exit (the first 600 s, or --duration)")
     dev.set_defaults(func=_can_devices)

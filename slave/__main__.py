@@ -7,7 +7,6 @@ from slave.node import SlaveNode
 
 
 def add_arguments(parser) -> None:
-    parser.add_argument("--hardware", metavar="FILE", help="hardware description (--hal can)")
     parser.add_argument("--environment", default="aluminum",
                         help="--hal sim: environment preset (default: %(default)s)")
     parser.add_argument("--seed", type=int, help="--hal sim: seed of the sensor noise")
@@ -16,7 +15,7 @@ def add_arguments(parser) -> None:
 def hal_arguments(args) -> dict:
     if args.hal == "sim":
         return {"environment": args.environment, "seed": args.seed}
-    return {"hardware": args.hardware}
+    return {}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -114,6 +114,67 @@ def test_slave_process_on_can_closes_the_teleoperation_loop_like_the_sim_hal(tmp
     assert hal["send_errors"] == 0
 
 
+HW_LEADER = ROOT / "sim" / "hardware" / "leader_2dof_udp.toml"
+
+
+@pytest.mark.skipif(bool(NETNS_REASON), reason=NETNS_REASON or "namespaces available")
+def test_leader_arm_master_process_on_can_drives_the_slave(tmp_path):
+    """``python -m master --hal can``: a leader arm on two emulated CiA 402 drives
+    (``python -m sim can-devices``, a low-friction arm with a 1 N hand on its handle) drives
+    ``python -m slave --hal sim`` over Zenoh. The master's handle position comes through CAN as
+    the leader's ground truth, and the slave follows it."""
+    import numpy as np
+
+    config = tmp_path / "leader.toml"
+    config.write_text("[sim.slave.friction]\ncoulomb = [0.02, 0.02]\nstiction = [0.03, 0.03]\n"
+                      "viscous = [0.3, 0.15]\n")
+    script = tmp_path / "run.sh"
+    script.write_text(textwrap.dedent(f"""
+        set -e
+        {netns.SETUP}
+        cd {ROOT}
+        {sys.executable} -m sim can-devices --hardware {HW_LEADER} --environment free \\
+            --config {config} --hand-force -1 0 0 --duration 60 \\
+            --record {tmp_path}/truth.npz > {tmp_path}/devices.log 2>&1 &
+        DEV=$!
+        for i in $(seq 100); do grep -q "can-devices up" {tmp_path}/devices.log && break; \\
+            sleep 0.1; done
+        {sys.executable} -m slave --hal sim --environment free --listen tcp/127.0.0.1:7503 \\
+            --duration 6 --record {tmp_path}/slave.npz > {tmp_path}/slave.log 2>&1 &
+        SLAVE=$!
+        for i in $(seq 100); do grep -q "slave up" {tmp_path}/slave.log && break; \\
+            sleep 0.1; done
+        {sys.executable} -m master --hal can --hardware {HW_LEADER} \\
+            --connect tcp/127.0.0.1:7503 --duration 3 --record {tmp_path}/master.npz \\
+            > {tmp_path}/master.log 2>&1
+        wait $SLAVE
+        kill -TERM $DEV
+        wait $DEV
+    """))
+    result = subprocess.run(["unshare", "-n", "bash", str(script)], capture_output=True,
+                            text=True, timeout=120)
+    logs = "".join((tmp_path / f"{n}.log").read_text() for n in ("devices", "slave", "master")
+                   if (tmp_path / f"{n}.log").exists())
+    assert result.returncode == 0, result.stdout + result.stderr + logs
+    assert "HAL fault" not in logs, logs
+    m = np.load(tmp_path / "master.npz")
+    s = np.load(tmp_path / "slave.npz")
+    truth = np.load(tmp_path / "truth.npz")
+    engaged = np.flatnonzero(m["mode"] == 1)
+    assert engaged.size > 1000, "the master never coupled"
+    x_m = m["x"][:, :2]
+    moved = x_m[0, 0] - x_m[-1, 0]
+    assert moved > 0.02  # m: the hand pushed the handle along -x
+    # the handle through CAN is the leader's tool position (one cycle and a count apart)
+    x_true = np.column_stack([np.interp(m["t_ns"], truth["t_ns"], truth["x_true"][:, i])
+                              for i in range(2)])
+    assert np.abs(x_m - x_true).max() < 2e-3
+    # the slave followed: its tool moved with the handle (coupling lag under motion)
+    slave_moved = s["x_true"][0, :2] - np.array([np.interp(m["t_ns"][-1], s["t_ns"],
+                                                           s["x_true"][:, i]) for i in range(2)])
+    assert np.abs(slave_moved - (x_m[0] - x_m[-1])).max() < 0.1 * moved
+
+
 def test_udp_multicast_is_refused_outside_a_private_namespace():
     """Multicast must not reach a real network: this namespace has more than ``lo``, so
     opening the udp_multicast hardware file is refused, with the way out."""

@@ -104,11 +104,19 @@ def _file_descriptors(buses: list[can.BusABC]) -> list[int]:
 
 
 class CanDeviceHost:
-    """Emulated devices of ``hw`` on ``buses`` (by bus name), moving ``plant``."""
+    """Emulated devices of ``hw`` on ``buses`` (by bus name), moving ``plant``.
+
+    ``record_capacity`` > 0 keeps that many ground-truth samples (:meth:`save_record`).
+    ``hand_force`` (N, world, 3) is a constant force of an operator's hand on the tool, for an
+    emulated leader arm (``python -m master --hal can``); it is added to the drives' torques as
+    ``J^T F`` before the plant's actuator limits.
+    """
 
     def __init__(self, hw: HardwareConfig, buses: dict[str, can.BusABC], plant: SlavePlant,
-                 joint_names: list[str], record_capacity: int = 0):
+                 joint_names: list[str], record_capacity: int = 0,
+                 hand_force: np.ndarray | None = None):
         self.hw, self.buses, self.plant = hw, buses, plant
+        self.hand_force = None if hand_force is None else np.asarray(hand_force, dtype=float)
         # ground truth at each sample instant (SYNC, or an MIT step), for plots and analysis
         self.recorder = Recorder(record_capacity, {"t_ns": (), "F_e_true": (3,),
                                                    "x_true": (3,)}) if record_capacity else None
@@ -144,7 +152,10 @@ class CanDeviceHost:
         self.error: BaseException | None = None
 
     def _step_plant(self) -> None:
-        self.plant.step(self.joint_torque.copy())
+        tau = self.joint_torque.copy()
+        if self.hand_force is not None:  # an operator's hand on the tool (a leader arm's handle)
+            tau += self.plant.model.jacobian(self.plant.q)[:3].T @ self.hand_force
+        self.plant.step(tau)
         self.steps += 1
         self._step_due = False
         self._synced.clear()
