@@ -4,6 +4,8 @@
 of the same process, so their time (and the GIL they share with the HAL) is part of each
 figure, as a slow device would be. It reports the HAL read + write time per cycle (p50, p99),
 and the CPU time of the HAL's thread in it (its own code and python-can's, not the emulators').
+Then the same cycle with the emulators served inside the HAL's sends, in the HAL's thread, and
+their time subtracted: the HAL's own read + write (its code and python-can ``virtual``'s).
 
 ``python bench/can_hal.py --cross-process [--seconds 60]`` (as root): the emulators run as
 ``python -m sim can-devices`` in another process over ``udp_multicast``, both inside a private
@@ -69,6 +71,75 @@ def in_process(cycles: int) -> dict:
             "read_write_p99_us": float(np.percentile(us, 99)),
             "hal_cpu_p50_us": float(np.median(cpu_us)),
             "hal_cpu_p99_us": float(np.percentile(cpu_us, 99)), "missed_replies": missed}
+
+
+def inline(cycles: int) -> dict:
+    """The HAL's own time per cycle: the emulators are served inside the HAL's sends, in the
+    same thread, and the time spent in them is subtracted (no thread hand-over, no GIL)."""
+    import can
+
+    from common.can.hal import CanSlaveHal
+    from common.can.hardware import load_hardware
+    from common.config import NodeConfig
+    from common.model import load
+    from sim.can_devices.host import CanDeviceHost
+    from sim.config import SlaveConfig, WallConfig
+    from sim.plant import SlavePlant
+
+    hw = load_hardware(ROOT / "sim" / "hardware" / "paper_2dof.toml")
+    device = {n: can.Bus(interface="virtual", channel=f"inline-{n}") for n in hw.buses}
+    model = load("paper_2dof")
+    plant = SlavePlant(model.clone(), SlaveConfig(), WallConfig(present=False), 1e-3,
+                       np.random.default_rng(0))
+    host = CanDeviceHost(hw, device, plant, model.joint_names)
+    spent = [0]
+
+    def serve() -> None:
+        t0 = time.perf_counter_ns()
+        for name, bus in device.items():
+            msg = bus.recv(0.0)
+            while msg is not None:
+                host.handle(name, msg)
+                msg = bus.recv(0.0)
+        spent[0] += time.perf_counter_ns() - t0
+
+    class Inline(can.BusABC):
+        """The HAL's side of a virtual channel; each frame it sends is served at once."""
+
+        def __init__(self, channel: str):
+            self.inner = can.Bus(interface="virtual", channel=channel)
+            super().__init__(channel=channel)
+
+        def send(self, msg, timeout=None):
+            self.inner.send(msg, timeout)
+            serve()
+
+        def _recv_internal(self, timeout):
+            return self.inner.recv(timeout), False
+
+        def shutdown(self):
+            self.inner.shutdown()
+            super().shutdown()
+
+    mine = {n: Inline(f"inline-{n}") for n in hw.buses}
+    hal = CanSlaveHal(NodeConfig(), hw, buses=mine, reply_timeout_s=0.01)
+    hal.configure()
+    hal.activate()
+    own = np.empty(cycles)
+    for k in range(cycles):
+        spent[0] = 0
+        t0 = time.perf_counter_ns()
+        hal.read(k)
+        hal.write(k, np.array([0.2, -0.1]))
+        own[k] = time.perf_counter_ns() - t0 - spent[0]
+    missed = hal.missed_replies
+    hal.cleanup()
+    host.stop()
+    for bus in [*device.values(), *mine.values()]:
+        bus.shutdown()
+    us = own / 1e3
+    return {"cycles": cycles, "hal_own_p50_us": float(np.median(us)),
+            "hal_own_p99_us": float(np.percentile(us, 99)), "missed_replies": missed}
 
 
 CLIENT = textwrap.dedent("""
@@ -150,6 +221,10 @@ def main() -> int:
           f"{r['read_write_p50_us']:.0f} us, p99 {r['read_write_p99_us']:.0f} us over "
           f"{r['cycles']} cycles, {r['missed_replies']} missed replies; the HAL thread's own "
           f"CPU time per cycle p50 {r['hal_cpu_p50_us']:.0f} us, p99 {r['hal_cpu_p99_us']:.0f} us")
+    r = result["inline"] = inline(args.cycles)
+    print(f"in-process, devices served inline (their time subtracted): the HAL's own read+write "
+          f"p50 {r['hal_own_p50_us']:.0f} us, p99 {r['hal_own_p99_us']:.0f} us over "
+          f"{r['cycles']} cycles, {r['missed_replies']} missed replies")
     if args.cross_process:
         c = result["cross_process"] = cross_process(args.seconds)
         print(f"cross-process (udp_multicast in a private namespace), {args.seconds:g} s at "
