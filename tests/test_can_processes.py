@@ -25,6 +25,22 @@ HW_UDP = ROOT / "sim" / "hardware" / "paper_2dof_udp.toml"
 
 NETNS_REASON = netns.unavailable_reason()
 
+
+def background(command: str, log: Path, ready: str, pid_var: str) -> str:
+    """Shell lines: start ``command`` in the background (output to ``log``, its pid in
+    ``$pid_var``) and wait up to 10 s for ``ready`` in the log."""
+    return (f"{command} > {log} 2>&1 &\n{pid_var}=$!\n"
+            f"for i in $(seq 100); do grep -q \"{ready}\" {log} && break; sleep 0.1; done\n")
+
+
+def run_in_namespace(tmp_path: Path, body: str) -> subprocess.CompletedProcess:
+    """Run the shell ``body`` (``set -e``, from the repository root) in a new private network
+    namespace with the loopback set up for multicast."""
+    script = tmp_path / "run.sh"
+    script.write_text(f"set -e\n{netns.SETUP}\ncd {ROOT}\n{body}")
+    return subprocess.run(["unshare", "-n", "bash", str(script)], capture_output=True,
+                          text=True, timeout=120)
+
 CLIENT = textwrap.dedent("""
     import json, time
     import numpy as np
@@ -55,22 +71,11 @@ CLIENT = textwrap.dedent("""
 def test_can_hal_and_emulators_in_separate_processes_over_udp_multicast(tmp_path):
     client = tmp_path / "client.py"
     client.write_text(CLIENT.format(hw=str(HW_UDP)))
-    script = tmp_path / "run.sh"
-    script.write_text(textwrap.dedent(f"""
-        set -e
-        {netns.SETUP}
-        cd {ROOT}
-        {sys.executable} -m sim can-devices --hardware {HW_UDP} --environment free \\
-            --duration 30 > {tmp_path}/devices.log 2>&1 &
-        DEV=$!
-        for i in $(seq 100); do grep -q "can-devices up" {tmp_path}/devices.log && break; \\
-            sleep 0.1; done
-        {sys.executable} {client}
-        kill -TERM $DEV
-        wait $DEV
-    """))
-    result = subprocess.run(["unshare", "-n", "bash", str(script)], capture_output=True,
-                            text=True, timeout=120)
+    devices = (f"{sys.executable} -m sim can-devices --hardware {HW_UDP} --environment free "
+               "--duration 30")
+    result = run_in_namespace(tmp_path, background(devices, tmp_path / "devices.log",
+                                                   "can-devices up", "DEV")
+                              + f"{sys.executable} {client}\nkill -TERM $DEV\nwait $DEV\n")
     assert result.returncode == 0, result.stdout + result.stderr + \
         (tmp_path / "devices.log").read_text()
     line = next(ln for ln in result.stdout.splitlines() if ln.startswith("RESULT "))
@@ -128,31 +133,18 @@ def test_leader_arm_master_process_on_can_drives_the_slave(tmp_path):
     config = tmp_path / "leader.toml"
     config.write_text("[sim.slave.friction]\ncoulomb = [0.02, 0.02]\nstiction = [0.03, 0.03]\n"
                       "viscous = [0.3, 0.15]\n")
-    script = tmp_path / "run.sh"
-    script.write_text(textwrap.dedent(f"""
-        set -e
-        {netns.SETUP}
-        cd {ROOT}
-        {sys.executable} -m sim can-devices --hardware {HW_LEADER} --environment free \\
-            --config {config} --hand-force -1 0 0 --duration 60 \\
-            --record {tmp_path}/truth.npz > {tmp_path}/devices.log 2>&1 &
-        DEV=$!
-        for i in $(seq 100); do grep -q "can-devices up" {tmp_path}/devices.log && break; \\
-            sleep 0.1; done
-        {sys.executable} -m slave --hal sim --environment free --listen tcp/127.0.0.1:7503 \\
-            --duration 6 --record {tmp_path}/slave.npz > {tmp_path}/slave.log 2>&1 &
-        SLAVE=$!
-        for i in $(seq 100); do grep -q "slave up" {tmp_path}/slave.log && break; \\
-            sleep 0.1; done
-        {sys.executable} -m master --hal can --hardware {HW_LEADER} \\
-            --connect tcp/127.0.0.1:7503 --duration 3 --record {tmp_path}/master.npz \\
-            > {tmp_path}/master.log 2>&1
-        wait $SLAVE
-        kill -TERM $DEV
-        wait $DEV
-    """))
-    result = subprocess.run(["unshare", "-n", "bash", str(script)], capture_output=True,
-                            text=True, timeout=120)
+    devices = (f"{sys.executable} -m sim can-devices --hardware {HW_LEADER} --environment free"
+               f" --config {config} --hand-force -1 0 0 --duration 60"
+               f" --record {tmp_path}/truth.npz")
+    slave = (f"{sys.executable} -m slave --hal sim --environment free --listen "
+             f"tcp/127.0.0.1:7503 --duration 6 --record {tmp_path}/slave.npz")
+    master = (f"{sys.executable} -m master --hal can --hardware {HW_LEADER} --connect "
+              f"tcp/127.0.0.1:7503 --duration 3 --record {tmp_path}/master.npz")
+    result = run_in_namespace(
+        tmp_path,
+        background(devices, tmp_path / "devices.log", "can-devices up", "DEV")
+        + background(slave, tmp_path / "slave.log", "slave up", "SLAVE")
+        + f"{master} > {tmp_path}/master.log 2>&1\nwait $SLAVE\nkill -TERM $DEV\nwait $DEV\n")
     logs = "".join((tmp_path / f"{n}.log").read_text() for n in ("devices", "slave", "master")
                    if (tmp_path / f"{n}.log").exists())
     assert result.returncode == 0, result.stdout + result.stderr + logs
