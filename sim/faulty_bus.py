@@ -9,7 +9,9 @@ test run is repeatable:
 - ``corrupt``: probability that a received frame's data is garbled (one byte XOR 0xFF, or the
   length cut), as a frame that passed a broken transceiver would be;
 - ``bus_off()``: from now on ``send`` raises :class:`can.CanOperationError` and nothing is
-  received, as a controller in bus-off does; ``recover()`` undoes it.
+  received, as a controller in bus-off does; ``recover()`` undoes it;
+- ``error_frames(n)``: the next ``n`` receives deliver error frames (what SocketCAN reports
+  for bus errors: bit, stuff, CRC, ack), ahead of the real traffic.
 
 Counters record what was injected, so tests can check that the HAL counted the same.
 """
@@ -40,6 +42,8 @@ class FaultyBus(can.BusABC):
         self._rng = random.Random(seed)
         self._held: collections.deque[tuple[float, can.Message]] = collections.deque()
         self._bus_off = False
+        self._error_frames_due = 0
+        self.error_frames_injected = 0
         self.dropped = 0
         self.corrupted = 0
         self.delayed = 0
@@ -49,6 +53,9 @@ class FaultyBus(can.BusABC):
 
     def bus_off(self) -> None:
         self._bus_off = True
+
+    def error_frames(self, n: int) -> None:
+        self._error_frames_due += n
 
     def recover(self) -> None:
         self._bus_off = False
@@ -72,6 +79,11 @@ class FaultyBus(can.BusABC):
     def _recv_internal(self, timeout: float | None):
         deadline = None if timeout is None else time.monotonic() + timeout
         while True:
+            if self._error_frames_due > 0:
+                self._error_frames_due -= 1
+                self.error_frames_injected += 1
+                return can.Message(is_error_frame=True, arbitration_id=0x004,
+                                   data=bytes(8), timestamp=time.time()), False
             now = time.monotonic()
             if self._held and self._held[0][0] <= now:
                 return self._held.popleft()[1], False

@@ -190,6 +190,34 @@ def test_bus_off_is_counted_then_a_fault():
         teardown(host, hal, dbus, hbus)
 
 
+def test_error_frames_are_counted_and_a_run_of_them_is_a_fault():
+    """Error frames (bus errors) are counted; one bad cycle is not a fault, ``bus_error_limit``
+    cycles in a row with error frames are, and torque goes off."""
+    wrap, faulty = faulty_wrapper()
+    host, hal, plant, dbus, hbus = rig(hal_bus_wrapper=wrap, bus_error_limit=3)
+    try:
+        hal.configure()
+        hal.activate()
+        faulty[0].error_frames(5)  # a burst within one cycle
+        hal.read(0)
+        hal.write(0, np.zeros(2))
+        for k in range(1, 5):  # clean cycles
+            hal.read(k)
+            hal.write(k, np.zeros(2))
+        assert hal.state is LifecycleState.ACTIVE and hal.error_frames == 5
+        for k in range(5, 10):
+            faulty[0].error_frames(1)
+            hal.read(k)
+            if hal.state is LifecycleState.FAULT:
+                break
+            hal.write(k, np.zeros(2))
+        assert hal.state is LifecycleState.FAULT and k == 7  # the third such cycle in a row
+        assert "error frames in 3 cycles in a row" in hal.fault_reason
+        assert all(d.commanded_torque_joint_Nm == 0.0 for d in hal.drives)
+    finally:
+        teardown(host, hal, dbus, hbus)
+
+
 def test_sensor_reports_the_plant_contact_force():
     """Push the arm into a wall through the drives: the ATI emulator reports the plant's
     contact force, and the HAL hands it over in the tool frame."""

@@ -15,7 +15,8 @@ library thread runs the cycle. Each cycle:
 ``write``
     each driver's command frames for its joint torque (the drive applies them at the next
     SYNC). A send that fails (``can.CanOperationError``: bus-off, full queue) is counted;
-    ``bus_error_limit`` of them in a row is a HAL fault. Error frames are counted too.
+    ``bus_error_limit`` of them in a row is a HAL fault. Error frames are counted too, and
+    ``bus_error_limit`` cycles in a row with error frames are a HAL fault.
 
 A drive in FAULT, an EMCY, a sensor status error or saturation is a HAL fault with the device
 named: torque goes off at once (every drive disabled). Unexpected or malformed frames are
@@ -86,7 +87,7 @@ class CanSlaveHal(Hal):
         reply_timeout_s, miss_limit, bus_error_limit: override the file's ``[timing]``: how
             long ``read`` waits for the replies of one cycle (s), the consecutive missed
             replies of a device before a HAL fault (counted while ACTIVE), the consecutive
-            failed sends before a HAL fault.
+            failed sends (or cycles with error frames, while ACTIVE) before a HAL fault.
         configure_timeout_s: how long each device has to answer at start-up (s).
     """
 
@@ -138,6 +139,8 @@ class CanSlaveHal(Hal):
         self.send_errors = 0
         self._consecutive_send_errors = 0
         self.error_frames = 0
+        self._cycle_error_frames = 0
+        self._error_cycles = 0  # consecutive cycles with error frames
         self.unclaimed_frames = 0
         ft = self.hw.ft_sensor
         self._R_tool_sensor = np.eye(3) if ft is None else rotation_rpy(ft.mounting_rpy)
@@ -245,6 +248,7 @@ class CanSlaveHal(Hal):
     def _dispatch(self, msg: can.Message) -> None:
         if msg.is_error_frame:
             self.error_frames += 1
+            self._cycle_error_frames += 1
             return
         for drive in self.drives:
             if drive.on_frame(msg):
@@ -290,6 +294,7 @@ class CanSlaveHal(Hal):
 
     def _sync_and_collect(self, timeout_s: float) -> None:
         """SYNC the drives, ask the sensor for its sample, and take the replies."""
+        self._cycle_error_frames = 0
         for name in self._sync_buses:
             self._send(self.buses[name], cia402.sync_frame())
         if self.sensor is not None:
@@ -327,6 +332,15 @@ class CanSlaveHal(Hal):
                     self.fault(f"F/T sensor: no reply for {self._misses['ft_sensor']} cycles")
             if self.sensor.fault:
                 self.fault(f"F/T sensor: {self.sensor.fault}")
+        # bus errors: a cycle with error frames counts; bus_error_limit such cycles in a row
+        # is a fault (isolated ones are only counted)
+        if self._cycle_error_frames:
+            self._error_cycles += 1
+            if self._error_cycles >= self.bus_error_limit and self._torque_on():
+                self.fault(f"CAN bus errors: error frames in {self._error_cycles} cycles in a "
+                           f"row ({self.error_frames} in all)")
+        else:
+            self._error_cycles = 0
         self._last_q, self._last_v, self._last_wrench = q, v, wrench
         return HalReading(t_ns=t_ns, t_sample_ns=t_ns, q=q, v=v, wrench_sensor=wrench,
                           state=self.state, fault_reason=self.fault_reason)

@@ -28,7 +28,7 @@ A TOML file describes the buses, one drive per joint and the force/torque sensor
     [timing]                     # optional
     reply_timeout_ms = 0.6       # how long each cycle waits for the replies (ms)
     miss_limit = 5               # consecutive missed replies before a HAL fault
-    bus_error_limit = 10         # consecutive failed sends before a HAL fault
+    bus_error_limit = 10         # failed sends, or cycles with error frames, in a row: fault
 
     [ft_sensor]
     protocol = "ati-can"
@@ -144,7 +144,7 @@ class FtSensorConfig:
 class TimingConfig:
     reply_timeout_ms: float = 0.6  # how long a cycle waits for the devices' replies (ms)
     miss_limit: int = 5  # consecutive missed replies of one device before a HAL fault
-    bus_error_limit: int = 10  # consecutive failed sends before a HAL fault
+    bus_error_limit: int = 10  # failed sends (or cycles with error frames) in a row: fault
 
 
 @dataclass(frozen=True)
