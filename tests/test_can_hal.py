@@ -28,12 +28,29 @@ _channels = itertools.count()
 NO_FRICTION = FrictionConfig(coulomb=(0.0, 0.0), stiction=(0.0, 0.0), viscous=(0.1, 0.1))
 
 
-def rig(hw=PAPER, wall=None, hal_bus_wrapper=None, **hal_kwargs):
-    """Emulated devices on fresh virtual buses, and a CAN HAL on the same channels."""
-    prefix = f"canhal-{next(_channels)}"
-    channels = {name: f"{prefix}-{name}" for name in hw.buses}
-    device_buses = {n: can.Bus(interface="virtual", channel=c) for n, c in channels.items()}
-    hal_buses = {n: can.Bus(interface="virtual", channel=c) for n, c in channels.items()}
+VCAN = ("vcan0", "vcan1")  # deploy/can/setup-can.sh --vcan; setup-can.sh --vcan vcan1
+HAVE_VCAN = all(Path(f"/sys/class/net/{name}").exists() for name in VCAN)
+# every test that takes ``kind`` runs over python-can ``virtual`` and, where the kernel has
+# them, over SocketCAN vcan0 (drives) and vcan1 (sensor: its ids 0x200.. would meet RPDO1)
+KINDS = pytest.mark.parametrize("kind", [
+    "virtual", pytest.param("vcan", marks=pytest.mark.skipif(
+        not HAVE_VCAN, reason="no SocketCAN vcan0 and vcan1 on this kernel "
+        "(deploy/can/setup-can.sh --vcan, and --vcan vcan1)"))])
+
+
+def rig(hw=PAPER, wall=None, hal_bus_wrapper=None, kind="virtual", **hal_kwargs):
+    """Emulated devices on fresh buses, and a CAN HAL on the same channels: python-can
+    ``virtual`` channels of their own, or SocketCAN vcan0 / vcan1 (``kind="vcan"``)."""
+    if kind == "vcan":
+        assert len(hw.buses) <= len(VCAN), "one vcan interface per bus"
+        channels = {name: VCAN[i] for i, name in enumerate(hw.buses)}
+        device_buses = {n: can.Bus(interface="socketcan", channel=c) for n, c in channels.items()}
+        hal_buses = {n: can.Bus(interface="socketcan", channel=c) for n, c in channels.items()}
+    else:
+        prefix = f"canhal-{next(_channels)}"
+        channels = {name: f"{prefix}-{name}" for name in hw.buses}
+        device_buses = {n: can.Bus(interface="virtual", channel=c) for n, c in channels.items()}
+        hal_buses = {n: can.Bus(interface="virtual", channel=c) for n, c in channels.items()}
     if hal_bus_wrapper is not None:
         hal_buses = {n: hal_bus_wrapper(b) for n, b in hal_buses.items()}
     model = load("paper_2dof")
@@ -66,10 +83,11 @@ def teardown(host, hal, device_buses, hal_buses):
             bus.shutdown()
 
 
-def test_can_hal_closes_the_loop_like_the_sim_hal():
+@KINDS
+def test_can_hal_closes_the_loop_like_the_sim_hal(kind):
     """Same torque profile through CAN and through the sim HAL: the same motion, up to the
     drives' one-cycle torque delay (CST applies a command at the next SYNC) and quantization."""
-    host, hal, plant, dbus, hbus = rig()
+    host, hal, plant, dbus, hbus = rig(kind=kind)
     try:
         hal.configure()
         hal.activate()
@@ -120,8 +138,9 @@ def test_absent_device_is_named_and_no_torque_is_enabled():
         teardown(host, hal, device_buses, hal_buses)
 
 
-def test_drive_fault_turns_the_hal_fault_and_torque_off():
-    host, hal, plant, dbus, hbus = rig()
+@KINDS
+def test_drive_fault_turns_the_hal_fault_and_torque_off(kind):
+    host, hal, plant, dbus, hbus = rig(kind=kind)
     try:
         hal.configure()
         hal.activate()
@@ -143,9 +162,10 @@ def test_drive_fault_turns_the_hal_fault_and_torque_off():
         teardown(host, hal, dbus, hbus)
 
 
-def test_missing_replies_raise_a_fault_after_the_limit_and_garbage_is_counted():
+@KINDS
+def test_missing_replies_raise_a_fault_after_the_limit_and_garbage_is_counted(kind):
     wrap, faulty = faulty_wrapper()
-    host, hal, plant, dbus, hbus = rig(hal_bus_wrapper=wrap, miss_limit=3)
+    host, hal, plant, dbus, hbus = rig(hal_bus_wrapper=wrap, miss_limit=3, kind=kind)
     try:
         hal.configure()
         hal.activate()
@@ -171,9 +191,10 @@ def test_missing_replies_raise_a_fault_after_the_limit_and_garbage_is_counted():
         teardown(host, hal, dbus, hbus)
 
 
-def test_bus_off_is_counted_then_a_fault():
+@KINDS
+def test_bus_off_is_counted_then_a_fault(kind):
     wrap, faulty = faulty_wrapper()
-    host, hal, plant, dbus, hbus = rig(hal_bus_wrapper=wrap, bus_error_limit=4)
+    host, hal, plant, dbus, hbus = rig(hal_bus_wrapper=wrap, bus_error_limit=4, kind=kind)
     try:
         hal.configure()
         hal.activate()
@@ -190,11 +211,12 @@ def test_bus_off_is_counted_then_a_fault():
         teardown(host, hal, dbus, hbus)
 
 
-def test_error_frames_are_counted_and_a_run_of_them_is_a_fault():
+@KINDS
+def test_error_frames_are_counted_and_a_run_of_them_is_a_fault(kind):
     """Error frames (bus errors) are counted; one bad cycle is not a fault, ``bus_error_limit``
     cycles in a row with error frames are, and torque goes off."""
     wrap, faulty = faulty_wrapper()
-    host, hal, plant, dbus, hbus = rig(hal_bus_wrapper=wrap, bus_error_limit=3)
+    host, hal, plant, dbus, hbus = rig(hal_bus_wrapper=wrap, bus_error_limit=3, kind=kind)
     try:
         hal.configure()
         hal.activate()
@@ -218,10 +240,11 @@ def test_error_frames_are_counted_and_a_run_of_them_is_a_fault():
         teardown(host, hal, dbus, hbus)
 
 
-def test_sensor_reports_the_plant_contact_force():
+@KINDS
+def test_sensor_reports_the_plant_contact_force(kind):
     """Push the arm into a wall through the drives: the ATI emulator reports the plant's
     contact force, and the HAL hands it over in the tool frame."""
-    host, hal, plant, dbus, hbus = rig(wall=WallConfig(distance=0.0, stiffness=2e4,
+    host, hal, plant, dbus, hbus = rig(kind=kind, wall=WallConfig(distance=0.0, stiffness=2e4,
                                                        damping=200.0))
     try:
         hal.configure()
