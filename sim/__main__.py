@@ -156,7 +156,8 @@ def _can_devices(args: argparse.Namespace) -> int:
     if args.record:
         host.save_record(args.record)
         print(f"wrote {args.record}", flush=True)
-    print(f"can-devices stopped after {host.steps} plant periods", flush=True)
+    print(f"can-devices stopped after {host.steps} plant periods, "
+          f"{time.process_time():.1f} s of CPU", flush=True)
     return 0
 
 
