@@ -32,19 +32,16 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def in_process(cycles: int) -> dict:
-    import can
-
     from common.can.hal import CanSlaveHal
     from common.can.hardware import load_hardware
     from common.config import NodeConfig
     from common.model import load
-    from sim.can_devices.host import CanDeviceHost
+    from sim.can_devices.host import CanDeviceHost, virtual_bus_pair
     from sim.config import SlaveConfig, WallConfig
     from sim.plant import SlavePlant
 
     hw = load_hardware(ROOT / "sim" / "hardware" / "paper_2dof.toml")
-    device = {n: can.Bus(interface="virtual", channel=f"bench-{n}") for n in hw.buses}
-    mine = {n: can.Bus(interface="virtual", channel=f"bench-{n}") for n in hw.buses}
+    device, mine = virtual_bus_pair(hw, "bench")
     model = load("paper_2dof")
     plant = SlavePlant(model.clone(), SlaveConfig(), WallConfig(present=False), 1e-3,
                        np.random.default_rng(0))

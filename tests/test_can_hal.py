@@ -16,7 +16,7 @@ from common.can.hardware import load_hardware
 from common.config import NodeConfig
 from common.hal import HalError, LifecycleState
 from common.model import load
-from sim.can_devices.host import CanDeviceHost
+from sim.can_devices.host import CanDeviceHost, virtual_bus_pair
 from sim.config import FrictionConfig, SlaveConfig, WallConfig
 from sim.faulty_bus import FaultyBus
 from sim.hal import SimSlaveHal
@@ -47,10 +47,7 @@ def rig(hw=PAPER, wall=None, hal_bus_wrapper=None, kind="virtual", **hal_kwargs)
         device_buses = {n: can.Bus(interface="socketcan", channel=c) for n, c in channels.items()}
         hal_buses = {n: can.Bus(interface="socketcan", channel=c) for n, c in channels.items()}
     else:
-        prefix = f"canhal-{next(_channels)}"
-        channels = {name: f"{prefix}-{name}" for name in hw.buses}
-        device_buses = {n: can.Bus(interface="virtual", channel=c) for n, c in channels.items()}
-        hal_buses = {n: can.Bus(interface="virtual", channel=c) for n, c in channels.items()}
+        device_buses, hal_buses = virtual_bus_pair(hw, f"canhal-{next(_channels)}")
     if hal_bus_wrapper is not None:
         hal_buses = {n: hal_bus_wrapper(b) for n, b in hal_buses.items()}
     model = load("paper_2dof")
@@ -119,9 +116,7 @@ def test_can_hal_closes_the_loop_like_the_sim_hal(kind):
 def test_absent_device_is_named_and_no_torque_is_enabled():
     hw = dataclasses.replace(PAPER, drives=(PAPER.drives[0], dataclasses.replace(
         PAPER.drives[1], node_id=9)))
-    prefix = f"canhal-{next(_channels)}"
-    device_buses = {n: can.Bus(interface="virtual", channel=f"{prefix}-{n}") for n in hw.buses}
-    hal_buses = {n: can.Bus(interface="virtual", channel=f"{prefix}-{n}") for n in hw.buses}
+    device_buses, hal_buses = virtual_bus_pair(hw, f"canhal-{next(_channels)}")
     model = load("paper_2dof")
     plant = SlavePlant(model.clone(), SlaveConfig(), WallConfig(present=False), 1e-3,
                        np.random.default_rng(0))
@@ -332,9 +327,7 @@ def test_device_host_runs_each_period_once_after_the_commands_or_at_the_next_syn
     handed to the host by hand here, so the order is exact."""
     import threading
 
-    prefix = f"canhost-{next(_channels)}"
-    device_buses = {n: can.Bus(interface="virtual", channel=f"{prefix}-{n}") for n in PAPER.buses}
-    hal_buses = {n: can.Bus(interface="virtual", channel=f"{prefix}-{n}") for n in PAPER.buses}
+    device_buses, hal_buses = virtual_bus_pair(PAPER, f"canhost-{next(_channels)}")
     model = load("paper_2dof")
     plant = SlavePlant(model.clone(), SlaveConfig(friction=NO_FRICTION),
                        WallConfig(present=False), 1e-3, np.random.default_rng(0))

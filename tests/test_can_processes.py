@@ -1,10 +1,11 @@
-"""CAN across processes and on a real kernel bus.
+"""CAN across processes: the device emulators (``python -m sim can-devices``), the CAN HAL,
+and the slave and master processes on it, over ``udp_multicast`` inside a private network
+namespace that each test creates (``unshare -n``; lo up with multicast and a route for
+224.0.0.0/4), so that no multicast ever leaves it. Skipped, with the reason, where namespaces
+cannot be made.
 
-- ``udp_multicast`` between the device emulators (``python -m sim can-devices``) and the CAN HAL
-  in another process, inside a private network namespace that this test creates
-  (``unshare -n``; lo up with multicast and a route for 224.0.0.0/4), so that no multicast ever
-  leaves it. Skipped, with the reason, where namespaces cannot be made.
-- SocketCAN ``vcan0``, when the kernel has it; skipped otherwise.
+SocketCAN (vcan0 and vcan1, where the kernel has them) is covered by the HAL tests of
+``tests/test_can_hal.py``, which run over it as well as over ``virtual``.
 """
 
 from __future__ import annotations
@@ -177,44 +178,3 @@ def test_udp_multicast_is_refused_outside_a_private_namespace():
     bus = load_hardware(HW_UDP).buses["drives"]
     with pytest.raises(OSError, match="private network namespace"):
         bus.open()
-
-
-@pytest.mark.skipif(not Path("/sys/class/net/vcan0").exists(),
-                    reason="no SocketCAN vcan0 on this kernel (deploy/can/setup-can.sh --vcan)")
-def test_can_hal_on_socketcan_vcan0():  # pragma: no cover - needs a kernel with vcan
-    import dataclasses
-
-    import can
-    import numpy as np
-
-    from common.can.hal import CanSlaveHal
-    from common.can.hardware import load_hardware
-    from common.config import NodeConfig
-    from common.model import load
-    from sim.can_devices.host import CanDeviceHost
-    from sim.config import SlaveConfig, WallConfig
-    from sim.plant import SlavePlant
-
-    # one kernel bus: the drives only (the sensor's ids 0x200.. would meet RPDO1 0x20n)
-    paper = load_hardware(ROOT / "sim" / "hardware" / "paper_2dof.toml")
-    hw = dataclasses.replace(paper, ft_sensor=None,
-                             buses={"drives": paper.buses["drives"]})
-    device = {n: can.Bus(interface="socketcan", channel="vcan0") for n in hw.buses}
-    mine = {n: can.Bus(interface="socketcan", channel="vcan0") for n in hw.buses}
-    model = load("paper_2dof")
-    plant = SlavePlant(model.clone(), SlaveConfig(), WallConfig(present=False), 1e-3,
-                       np.random.default_rng(0))
-    host = CanDeviceHost(hw, device, plant, model.joint_names).start_thread()
-    hal = CanSlaveHal(NodeConfig(), hw, buses=mine, reply_timeout_s=0.02)
-    try:
-        hal.configure()
-        hal.activate()
-        for k in range(100):
-            hal.read(k)
-            hal.write(k, np.array([0.5, 0.0]))
-        assert hal.state.name == "ACTIVE"
-    finally:
-        hal.cleanup()
-        host.stop()
-        for bus in [*device.values(), *mine.values()]:
-            bus.shutdown()

@@ -45,7 +45,7 @@ from sim.plant import SlavePlant
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["CanDeviceHost"]
+__all__ = ["CanDeviceHost", "virtual_bus_pair"]
 
 SYNC_ID = 0x080
 
@@ -87,6 +87,17 @@ class _JointProxy:
         plant = self.host.plant
         angle = (plant.q[self.index] - c.zero_offset) * c.gear_ratio * c.direction
         return float(angle), float(plant.v[self.index] * c.gear_ratio * c.direction)
+
+
+def virtual_bus_pair(hw: HardwareConfig, tag: str) -> tuple[dict[str, can.BusABC],
+                                                              dict[str, can.BusABC]]:
+    """Two python-can ``virtual`` buses per bus of ``hw``, on a channel named ``tag-<bus>``:
+    ``(the devices' side, the HAL's side)``, each keyed by bus name. The caller shuts them
+    down."""
+    def side() -> dict[str, can.BusABC]:
+        return {name: can.Bus(interface="virtual", channel=f"{tag}-{name}") for name in hw.buses}
+
+    return side(), side()
 
 
 def _file_descriptors(buses: list[can.BusABC]) -> list[int]:

@@ -13,13 +13,12 @@ from __future__ import annotations
 
 import itertools
 
-import can
 import numpy as np
 
 from common.can.hal import CanSlaveHal
 from common.can.hardware import HardwareConfig, load_hardware
 from common.config import NodeConfig
-from sim.can_devices.host import CanDeviceHost
+from sim.can_devices.host import CanDeviceHost, virtual_bus_pair
 from sim.plant import SensorReading, SlavePlant
 
 __all__ = ["CanPlantIO", "DEFAULT_HARDWARE"]
@@ -35,8 +34,7 @@ class CanPlantIO:
                  joint_names: list[str]):
         hw = hardware if isinstance(hardware, HardwareConfig) else load_hardware(hardware)
         tag = f"lockstep-{next(_channels)}"
-        self._device = {n: can.Bus(interface="virtual", channel=f"{tag}-{n}") for n in hw.buses}
-        self._mine = {n: can.Bus(interface="virtual", channel=f"{tag}-{n}") for n in hw.buses}
+        self._device, self._mine = virtual_bus_pair(hw, tag)
         self.plant = plant
         self.host = CanDeviceHost(hw, self._device, plant, joint_names).start_thread()
         # lockstep: wait as long as the emulators need, and never call that a miss
