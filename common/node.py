@@ -13,8 +13,10 @@ import logging
 
 import numpy as np
 
+from common.config import NodeConfig
 from common.hal import Hal, LifecycleState
 from common.messages import Receiver, StateMessage, round_trip_time_ns
+from common.teleop import CouplingGains
 from common.transport import Link, PeerEventKind
 
 logger = logging.getLogger(__name__)
@@ -83,11 +85,15 @@ class PeerInput:
 class NodeBase:
     """Housekeeping shared by the master and slave nodes."""
 
-    hal: Hal
     peer: PeerInput
     cycles: int
 
-    def __init__(self) -> None:
+    def __init__(self, config: NodeConfig, hal: Hal, link: Link, clock) -> None:
+        self.config, self.hal, self.link, self.clock = config, hal, link, clock
+        c = config.control
+        self.dt = c.period
+        self.gains = CouplingGains(kp=c.kp, kd=c.kd, force_feedback=c.force_feedback,
+                                   force_feedforward=c.force_feedforward)
         self.loop = None  # the RateLoop running this node, for its statistics
         self._stats_cycle = -1000
         self._stats_cache: dict = {}

@@ -31,7 +31,7 @@ from common.messages import (
 )
 from common.node import NodeBase, PeerInput
 from common.recording import Recorder
-from common.teleop import CouplingGains, PeerSignals, make_law
+from common.teleop import PeerSignals, make_law
 from common.transport import Link
 
 logger = logging.getLogger(__name__)
@@ -44,17 +44,9 @@ class MasterNode(NodeBase):
 
     def __init__(self, config: NodeConfig, hal: Hal, link: Link, record_capacity: int = 0,
                  clock=time.monotonic_ns):
-        super().__init__()
-        self.config = config
-        self.hal = hal
-        self.link = link
-        self.clock = clock
-        c = config.control
-        self.dt = c.period
+        super().__init__(config, hal, link, clock)
         self.m = hal.n
-        gains = CouplingGains(kp=c.kp, kd=c.kd, force_feedback=c.force_feedback,
-                              force_feedforward=c.force_feedforward)
-        self.half, _ = make_law(config.law, gains)
+        self.half, _ = make_law(config.law, self.gains)
         self.peer = PeerInput(link, SlaveState, self.m)
         s = config.supervisor
         self._hold_ns = round(s.hold_after_ms * 1e6)

@@ -226,7 +226,7 @@ def run_demo(duration: float = 5.0, out: Path | None = None, port: int | None = 
         raise ValueError(f"slave_hal must be 'sim' or 'can', got {slave_hal!r}")
     port = port or free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    common = ["--config", str(config)] if config else []
+    config_args = ["--config", str(config)] if config else []
     hardware = str(hardware or DEFAULT_CAN_HARDWARE)
     with tempfile.TemporaryDirectory(prefix="twoport-demo-") as tmp:
         tmp = Path(tmp)
@@ -239,7 +239,7 @@ def run_demo(duration: float = 5.0, out: Path | None = None, port: int | None = 
                 devices = start_process("sim", ["can-devices", "--hardware", hardware,
                                                 "--environment", "aluminum", "--duration",
                                                 str(duration + 40.0), "--record",
-                                                str(devices_rec), *common], devices_log)
+                                                str(devices_rec), *config_args], devices_log)
                 procs.append(devices)
                 if not wait_for_line(devices_log, "can-devices up", 30.0):
                     raise RuntimeError("the CAN device emulators did not start:\n"
@@ -249,13 +249,13 @@ def run_demo(duration: float = 5.0, out: Path | None = None, port: int | None = 
                 hal_args = ["--hal", "sim", "--environment", "aluminum"]
             slave = start_process("slave", [*hal_args, "--listen", endpoint, "--duration",
                                             str(duration + 2.5), "--record", str(slave_rec),
-                                            *common, *(extra_slave or [])], slave_log)
+                                            *config_args, *(extra_slave or [])], slave_log)
             procs.append(slave)
             if not wait_for_line(slave_log, "slave up", 30.0):
                 raise RuntimeError("the slave did not start:\n" + slave_log.read_text())
             master = start_process("master", ["--hal", "sim", "--connect", endpoint,
                                               "--duration", str(duration + 1.0), "--record",
-                                              str(master_rec), *common,
+                                              str(master_rec), *config_args,
                                               *(extra_master or [])], master_log)
             procs.append(master)
             master.wait(timeout=duration + 60)

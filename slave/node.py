@@ -44,7 +44,7 @@ from common.messages import (
 )
 from common.node import NodeBase, PeerInput
 from common.recording import Recorder
-from common.teleop import CouplingGains, PeerSignals, make_law
+from common.teleop import PeerSignals, make_law
 from common.transport import Link
 from slave.supervisor import SlaveSupervisor, SupervisorState
 
@@ -73,21 +73,14 @@ class SlaveNode(NodeBase):
 
     def __init__(self, config: NodeConfig, hal: Hal, link: Link, record_capacity: int = 0,
                  clock=time.monotonic_ns):
-        super().__init__()
-        self.config = config
-        self.hal = hal
-        self.link = link
-        self.clock = clock
+        super().__init__(config, hal, link, clock)
         c = config.control
-        self.dt = c.period
         self.model = robot_model.load(config.robot)
         if self.model.nv != hal.n:
             raise HalError(f"robot {config.robot} has {self.model.nv} joints, the HAL {hal.n}")
         self.axes = list(config.task_axes)
         self.m = len(self.axes)
-        gains = CouplingGains(kp=c.kp, kd=c.kd, force_feedback=c.force_feedback,
-                              force_feedforward=c.force_feedforward)
-        _, self.half = make_law(config.law, gains)
+        _, self.half = make_law(config.law, self.gains)
         self.mbfc = None
         if config.mbfc:
             self.mbfc = ModelBasedForceController(self.model.clone(), epsilon=c.epsilon,
@@ -99,9 +92,6 @@ class SlaveNode(NodeBase):
         self.offset = np.zeros(self.m)  # x_m0 - x_s0: the slave pose in the master's frame
         self.status_every = max(1, round(1.0 / (config.supervisor.status_rate_hz * self.dt)))
         self.cycles = 0
-        self.loop = None
-        self._stats_cycle = -1000
-        self._stats_cache: dict = {}  # the RateLoop running this node, for its statistics
         self.hal_errors = 0
         self.recorder = None
         if record_capacity:

@@ -132,6 +132,7 @@ class CanSlaveHal(Hal):
         self.buses: dict[str, can.BusABC] = {}
         self._opened: list[can.BusABC] = []
         self.drives: list = []
+        self._drive_buses: list[can.BusABC] = []  # each drive's bus, in the order of drives
         self.sensor: ati.AtiFtSensor | None = None
         self._sync_buses: list[str] = []
         self._misses: dict[str, int] = {}
@@ -173,6 +174,7 @@ class CanSlaveHal(Hal):
                     drive = mit.MitDrive(_mit_config(d), bus)
                 drive.configure(self.configure_timeout_s)
                 self.drives.append(drive)
+                self._drive_buses.append(bus)
             if self.hw.ft_sensor is not None:
                 ft = self.hw.ft_sensor
                 self.sensor = ati.AtiFtSensor(ati.FtSensorConfig(
@@ -205,10 +207,9 @@ class CanSlaveHal(Hal):
                        + " did not reach OPERATION ENABLED within 1 s")
 
     def _on_deactivate(self) -> None:
-        for drive in self.drives:
+        for drive, bus in zip(self.drives, self._drive_buses, strict=True):
             try:
                 drive.disable()
-                bus = self.buses[self.drive_configs[self.drives.index(drive)].bus]
                 for msg in drive.command_frames(0.0):
                     self._send(bus, msg)
             except (HalError, ValueError):
@@ -219,7 +220,7 @@ class CanSlaveHal(Hal):
             close = getattr(drive, "close", None)
             if close is not None:
                 close()
-        self.drives, self.sensor, self._sync_buses = [], None, []
+        self.drives, self._drive_buses, self.sensor, self._sync_buses = [], [], None, []
         self._close_buses()
 
     def _close_buses(self) -> None:
@@ -241,9 +242,9 @@ class CanSlaveHal(Hal):
                            f"{exc}")
 
     def _cycle_frames(self, tau: np.ndarray) -> None:
-        for drive, d, torque in zip(self.drives, self.drive_configs, tau, strict=True):
+        for drive, bus, torque in zip(self.drives, self._drive_buses, tau, strict=True):
             for msg in drive.command_frames(float(torque)):
-                self._send(self.buses[d.bus], msg)
+                self._send(bus, msg)
 
     def _dispatch(self, msg: can.Message) -> None:
         if msg.is_error_frame:
@@ -283,11 +284,9 @@ class CanSlaveHal(Hal):
         """A bus with a device that has not sent this cycle's sample (None: all answered).
         A sample is: CiA 402, TPDO1 and TPDO2 since the last reading; MIT, a reply since the
         last command; ATI, both gauge frames since the request."""
-        for drive, d in zip(self.drives, self.drive_configs, strict=True):
-            ready = drive.sample_ready if isinstance(drive, cia402.Cia402Drive) \
-                else drive.reading().fresh
-            if not ready:
-                return self.buses[d.bus]
+        for drive, bus in zip(self.drives, self._drive_buses, strict=True):
+            if not drive.sample_ready:
+                return bus
         if self.sensor is not None and not self.sensor.sample_ready:
             return self.buses[self.hw.ft_sensor.bus]
         return None

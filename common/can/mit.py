@@ -501,6 +501,11 @@ class MitDrive:
         self._update(reply)
         return True
 
+    @property
+    def sample_ready(self) -> bool:
+        """A reply arrived since the last command (``reading().fresh``, cheaply)."""
+        return self._state.fresh
+
     def reading(self) -> DriveReading:
         """The newest state at the joint (see :class:`DriveReading`)."""
         s, c = self._state, self.config

@@ -138,8 +138,8 @@ class CanDeviceHost:
         self._sync_buses = set()
         self._synced_drives: list[EmulatedCia402Drive] = []
         self._rpdos_at_sync: list[int] = []
-        self._step_due = False
-        self._synced: set[str] = set()  # buses that had their SYNC since the last step
+        # buses that had their SYNC since the last step (non-empty: a period is due)
+        self._synced: set[str] = set()
         order = {name: i for i, name in enumerate(joint_names)}
         for d in hw.drives:
             tap = _TapBus(buses[d.bus])
@@ -168,7 +168,6 @@ class CanDeviceHost:
             tau += self.plant.model.jacobian(self.plant.q)[:3].T @ self.hand_force
         self.plant.step(tau)
         self.steps += 1
-        self._step_due = False
         self._synced.clear()
 
     def handle(self, bus_name: str, msg: can.Message) -> None:
@@ -182,7 +181,6 @@ class CanDeviceHost:
                 self._record()
             self._feed(bus_name, msg)
             self._synced.add(bus_name)
-            self._step_due = True
             self._rpdos_at_sync = [d.counters.rpdos for d in self._synced_drives]
             return
         if not self._sync_buses and msg.arbitration_id in self._mit_commands \
@@ -194,7 +192,7 @@ class CanDeviceHost:
                     self._mit_commands[key] = 0
             self._mit_commands[msg.arbitration_id] += 1
         self._feed(bus_name, msg)
-        if sync_bus and self._step_due and all(
+        if sync_bus and self._synced and all(
                 d.counters.rpdos > n
                 for d, n in zip(self._synced_drives, self._rpdos_at_sync, strict=True)):
             self._step_plant()  # every drive has its next command: the period can run now
