@@ -75,7 +75,9 @@ class HalReading:
     For a slave, ``q``/``v`` are joint positions (rad or m) and velocities and
     ``wrench_sensor`` the wrench the robot applies on the environment in the sensor frame
     ``[fx fy fz tx ty tz]`` (N, N m). For a master device whose axes are the task axes, ``q``/``v``
-    are the handle position and velocity and ``wrench_sensor`` is zero when it has no sensor.
+    are the handle position and velocity and ``wrench_sensor`` is zero when it has no sensor;
+    ``deadman`` says whether the operator holds the dead-man switch now (``docs/wire-format.md``,
+    flag ``DEADMAN``): the master never asks to engage without it.
     """
 
     t_ns: int  # the time passed to read() (reader's monotonic clock, ns)
@@ -85,6 +87,9 @@ class HalReading:
     wrench_sensor: np.ndarray
     state: LifecycleState
     fault_reason: str = ""
+    # Master HALs: a person holds the dead-man switch at this sample (False when released, and
+    # on devices with no switch unless "always held" was opted into). Slave HALs leave it False.
+    deadman: bool = False
 
 
 @dataclass
