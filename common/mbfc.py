@@ -29,7 +29,8 @@ changed only by the control impulse and an O(dt^2) Coriolis term. That matters b
 storage rise above the energy supplied by up to 0.2 % of the energy moved at ``eps = 0.01`` in
 the property test (``tests/test_mbfc.py``), where the momentum form stays below it. The scheme
 therefore does not generate energy at the port; it needs ``K_v dt < lambda_min(M)``, the usual
-limit of a sampled velocity loop (the paper's arm at 1 kHz: ``K_v < ~90`` N m s/rad, vs 30).
+limit of a sampled velocity loop, which :func:`check_gains` enforces over the joint range (the
+paper's arm at 1 kHz: ``lambda_min(M) = 0.112`` kg m^2, so ``K_v < 112`` N m s/rad, vs 30).
 
 Torque limits and anti-windup
 -----------------------------
@@ -49,15 +50,29 @@ account the energy through the port with the force that was delivered.
 
 from __future__ import annotations
 
+import itertools
 import logging
+import math
 
 import numpy as np
+import pinocchio as pin
 
+from common.config import ConfigError
 from common.model import RobotModel, solve_small
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["ModelBasedForceController"]
+__all__ = ["GAIN_SAFETY_MARGIN", "ModelBasedForceController", "check_gains",
+           "min_mass_eigenvalue"]
+
+#: Fraction below the bound ``K_v dt < lambda_min`` at which :func:`check_gains` places the
+#: largest ``kv`` it suggests (and above which it warns): room for a minimum of ``lambda_min``
+#: between the sampled configurations and for inertia the URDF does not know about.
+GAIN_SAFETY_MARGIN = 0.1
+#: Most configurations :func:`min_mass_eigenvalue` evaluates on its grid (about 2 us each).
+MAX_GRID_POINTS = 20000
+#: Window sampled for a prismatic (or other non-revolute) joint without finite limits (m).
+UNBOUNDED_WINDOW = 1.0
 
 
 class ModelBasedForceController:
@@ -219,3 +234,166 @@ class ModelBasedForceController:
     def V(self) -> float:
         """Storage (eq. 64) at the last measured state and the current (advanced) model momentum."""
         return self.storage(self._q, self._v)
+
+
+# -- the gain check ----------------------------------------------------------------------------
+def _coordinate_grids(model: RobotModel, samples: int) -> list[tuple[np.ndarray, float, float]]:
+    """For each coordinate: its sample values, and the range the refinement may explore."""
+    lower, upper = model.position_limits
+    ignored = model.mass_matrix_ignores()
+    kinds = model.joint_kinds()
+    grids = []
+    for k in range(model.nq):
+        lo, hi = float(lower[k]), float(upper[k])
+        if ignored[k]:
+            # M does not depend on it (RobotModel.mass_matrix_ignores): one value suffices
+            value = min(max(0.0, lo), hi) if lo <= hi else 0.0
+            grids.append((np.array([value]), value, value))
+        elif kinds[k] == "revolute" and not (hi - lo < 2.0 * math.pi):
+            # M depends on a revolute angle through its sine and cosine: one turn is all of it
+            grids.append((np.linspace(-math.pi, math.pi, samples, endpoint=False),
+                          -2.0 * math.pi, 2.0 * math.pi))
+        else:
+            if not (math.isfinite(lo) and math.isfinite(hi) and hi - lo < 1e3):
+                logger.warning("%s: joint %s has no finite limits; sampling M(q) over "
+                               "[-%g, %g] only", model.name, model.joint_names[k],
+                               UNBOUNDED_WINDOW, UNBOUNDED_WINDOW)
+                lo, hi = max(lo, -UNBOUNDED_WINDOW), min(hi, UNBOUNDED_WINDOW)
+            grids.append((np.linspace(lo, hi, samples), lo, hi))
+    return grids
+
+
+def min_mass_eigenvalue(model: RobotModel, samples_per_joint: int = 15
+                        ) -> tuple[float, np.ndarray]:
+    """The smallest eigenvalue of the joint-space mass matrix over the joint range, and where.
+
+    ``M(q)`` (Pinocchio's CRBA, rotors of ``<mimic>`` joints included, as
+    :meth:`RobotModel.mass_matrix`) is evaluated on a grid of ``samples_per_joint`` values per
+    coordinate between the URDF limits -- fewer when the grid would exceed
+    ``MAX_GRID_POINTS`` configurations, never fewer than 3 -- and the three lowest points of the
+    grid are then refined by a pattern search within the limits (coordinate steps from half the
+    grid step, halved down to 1/64 of it), so a minimum between grid points is found rather
+    than just bracketed.
+
+    Ranges: a coordinate M cannot depend on (:meth:`RobotModel.mass_matrix_ignores`, the first
+    joint of a serial arm) is held at one value; a revolute joint whose range spans a full turn
+    or more is sampled over one turn, ``M`` being 2 pi-periodic in it; a prismatic joint without
+    finite limits over ``[-UNBOUNDED_WINDOW, UNBOUNDED_WINDOW]`` m, with a warning.
+
+    Returns:
+        ``(lambda_min, q)``: the smallest eigenvalue found (kg m^2, kg along prismatic joints)
+        and the configuration where it was found.
+
+    Raises:
+        ValueError: ``samples_per_joint < 2``.
+    """
+    if samples_per_joint < 2:
+        raise ValueError(f"samples_per_joint must be >= 2, got {samples_per_joint}")
+    pm = model.pin_model
+    data = pm.createData()  # not the model's workspace: safe beside a running controller
+    free = int(np.count_nonzero(~model.mass_matrix_ignores()))
+    samples = samples_per_joint
+    if free:
+        samples = max(3, min(samples, int(math.floor(MAX_GRID_POINTS ** (1.0 / free) + 1e-9))))
+    grids = _coordinate_grids(model, samples)
+    lower = np.array([lo for _, lo, _ in grids])
+    upper = np.array([hi for _, _, hi in grids])
+    grid_step = np.array([g[1] - g[0] if g.size > 1 else 0.0 for g, _, _ in grids])
+
+    configurations = np.array(list(itertools.product(*(g for g, _, _ in grids))), dtype=float)
+    stack = np.empty((len(configurations), model.nv, model.nv))
+    for i, q in enumerate(configurations):
+        stack[i] = pin.crba(pm, data, q)  # the upper triangle is filled
+    eigenvalues = np.linalg.eigvalsh(stack, UPLO="U")[:, 0]
+
+    def smallest(q: np.ndarray) -> float:
+        return float(np.linalg.eigvalsh(pin.crba(pm, data, q), UPLO="U")[0])
+
+    best_value, best_q = math.inf, configurations[0]
+    for start in np.argsort(eigenvalues)[:3]:
+        q, value = configurations[start].copy(), float(eigenvalues[start])
+        step, finest = grid_step / 2.0, grid_step / 64.0
+        while np.any(step > finest):
+            improved = False
+            for k in np.flatnonzero(step > finest):
+                for sign in (1.0, -1.0):
+                    trial = q.copy()
+                    trial[k] = min(max(q[k] + sign * step[k], lower[k]), upper[k])
+                    trial_value = smallest(trial)
+                    if trial_value < value:
+                        q, value, improved = trial, trial_value, True
+                        break
+            if not improved:
+                step = step / 2.0
+        if value < best_value:
+            best_value, best_q = value, q
+    return best_value, best_q
+
+
+def check_gains(model: RobotModel, kv: float, period: float, *, robot: str,
+                epsilon: float = 0.01, samples_per_joint: int = 15) -> float:
+    """Refuse an MBFC velocity gain that breaks the discrete bound ``K_v dt < lambda_min(M)``.
+
+    Why this bound. Within one period the velocity loop ``tau_c = K_v (q_m' - q')`` is a
+    sampled damper: while the actuators follow the command, the robot's velocity error obeys
+    ``e[k+1] = (I - dt M^-1 K_v) e[k] + ...``, whose eigenvalues lie in
+    ``[1 - K_v dt / lambda_min(M), 1 - K_v dt / lambda_max(M)]``. With ``K_v dt < lambda_min``
+    they are in (0, 1): the error decays without changing sign and the loop dissipates (in the
+    1-DOF storage of eq. 64 the discretisation returns the fraction ``K_v dt / (2 M)`` of the
+    dissipation, under half). Between ``lambda_min`` and ``2 lambda_min`` the error flips sign
+    every period -- chatter, at the torque limits -- and above ``2 lambda_min`` it diverges
+    (a non-finite command). The bound is the robot's own ``M``, not the model's ``M_r``: the
+    loop acts on the real inertia, and ``M_r = (1+eps) M`` enters the loop only while a joint
+    saturates (anti-windup feeds ``-tau_c`` to the model instead of ``tau_c`` to the robot),
+    where the bound becomes ``lambda_min(M_r)`` -- larger for ``eps > 0``, smaller for an
+    experiment's ``eps < 0``. So the check is ``K_v dt < min(1, 1+eps) lambda_min(M)``.
+
+    ``lambda_min`` is the smallest eigenvalue over the joint range (:func:`min_mass_eigenvalue`).
+    A gain within ``GAIN_SAFETY_MARGIN`` of the bound passes with a warning; the message of a
+    refusal gives the largest admissible ``kv``, ``(1 - GAIN_SAFETY_MARGIN)`` times the bound.
+
+    Args:
+        model: the robot's model (its workspace is not used: safe beside a running controller).
+        kv: the velocity gain ``K_v`` (N m s/rad), scalar.
+        period: the control period ``dt`` (s).
+        robot: the robot's name, for the message.
+        epsilon: MBFC's model-mass margin, ``M_r = (1+epsilon) M``.
+        samples_per_joint: grid size per coordinate (see :func:`min_mass_eigenvalue`).
+
+    Returns:
+        ``lambda_min(M)`` over the joint range (kg m^2; kg along prismatic joints).
+
+    Raises:
+        ConfigError: ``kv * period >= min(1, 1+epsilon) * lambda_min``, naming the robot,
+            ``lambda_min``, where it is and the largest admissible ``kv``; or a non-positive or
+            non-finite ``kv``, ``period`` or ``1 + epsilon``.
+    """
+    kv, period, epsilon = float(kv), float(period), float(epsilon)
+    if not (math.isfinite(kv) and kv > 0):
+        raise ConfigError(f"control.kv: must be finite and > 0, got {kv!r}")
+    if not (math.isfinite(period) and period > 0):
+        raise ConfigError(f"control.period: must be finite and > 0, got {period!r}")
+    if not (math.isfinite(epsilon) and epsilon > -1.0):
+        raise ConfigError(f"control.epsilon: must be finite and > -1, got {epsilon!r}")
+    lam, where = min_mass_eigenvalue(model, samples_per_joint)
+    bound = min(1.0, 1.0 + epsilon) * lam
+    admissible = (1.0 - GAIN_SAFETY_MARGIN) * bound / period
+    unit = "kg m^2" if all(k == "revolute" for k in model.joint_kinds()) else \
+        "kg m^2, kg along prismatic joints"
+    q_text = "[" + ", ".join(f"{x:.3g}" for x in where) + "]"
+    loaded = "" if epsilon >= 0 else f" (times 1+epsilon = {1 + epsilon:g}: M_r < M)"
+    if kv * period >= bound * (1.0 - 1e-9):  # at the bound, to rounding, is refused too
+        raise ConfigError(
+            f"control.kv: robot {robot}: K_v dt = {kv:g} x {period:g} s = {kv * period:.4g} is "
+            f"not below the smallest eigenvalue of the mass matrix, lambda_min(M) = {lam:.4g} "
+            f"{unit}{loaded}, found at q = {q_text}: MBFC's sampled velocity loop would chatter "
+            f"or diverge (K_v dt < lambda_min(M), see common.mbfc.check_gains). Largest "
+            f"admissible kv at this period: {admissible:.4g} N m s/rad "
+            f"({100 * GAIN_SAFETY_MARGIN:g} % below the bound {bound / period:.4g}); or "
+            f"shorten the period to below {bound / kv:.3g} s."
+        )
+    if kv * period > (1.0 - GAIN_SAFETY_MARGIN) * bound:
+        logger.warning("robot %s: kv = %g is within %g %% of MBFC's bound lambda_min/dt = %.4g "
+                       "(lambda_min(M) = %.4g at q = %s)", robot, kv, 100 * GAIN_SAFETY_MARGIN,
+                       bound / period, lam, q_text)
+    return lam

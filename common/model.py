@@ -68,6 +68,8 @@ class RobotModel:
         joint_names: names of the actuated joints, in ``q`` order.
         torque_limits: per-joint actuator limits (N m, or N for prismatic joints), from the URDF
             ``effort`` attributes.
+        position_limits: (lower, upper) joint limits (rad or m), from the URDF; Pinocchio gives
+            very large or infinite values to a joint without limits.
         velocity_limits: per-joint velocity limits (rad/s or m/s), from the URDF.
         tool_frame: name of the frame ``jacobian`` and ``tool_position`` refer to.
     """
@@ -99,6 +101,8 @@ class RobotModel:
         self._tool_id = pin_model.getFrameId(tool_frame)
         self.torque_limits = np.array(pin_model.effortLimit, dtype=float).copy()
         self.velocity_limits = np.array(pin_model.velocityLimit, dtype=float).copy()
+        self.position_limits = (np.array(pin_model.lowerPositionLimit, dtype=float).copy(),
+                                np.array(pin_model.upperPositionLimit, dtype=float).copy())
         self._lower_pairs = [(i, j) for i in range(self.nv) for j in range(i)]
         self._lower = np.tril_indices(self.nv, -1)
 
@@ -110,6 +114,49 @@ class RobotModel:
     def neutral(self) -> np.ndarray:
         """The neutral configuration (all zeros for revolute and prismatic joints)."""
         return pin.neutral(self.pin_model).copy()
+
+    def joint_kinds(self) -> list[str]:
+        """``"revolute"``, ``"prismatic"`` or ``"other"`` for each joint, in ``q`` order."""
+        kinds = []
+        for j in range(1, self.pin_model.njoints):
+            joint = self.pin_model.joints[j]
+            if joint.nq == 0:  # a mimic joint: no coordinate of its own
+                continue
+            name = joint.shortname()
+            if name.startswith(("JointModelRX", "JointModelRY", "JointModelRZ",
+                                "JointModelRevolute")):
+                kinds.append("revolute")
+            elif name.startswith(("JointModelPX", "JointModelPY", "JointModelPZ",
+                                  "JointModelPrismatic")):
+                kinds.append("prismatic")
+            else:
+                kinds.append("other")
+        return kinds
+
+    def mass_matrix_ignores(self) -> np.ndarray:
+        """For each coordinate, whether M(q) provably does not depend on it (bool array).
+
+        A coordinate is ignored when every joint it moves -- its own joint and the ``<mimic>``
+        joints that follow it -- hangs from the world frame. Such a joint moves its whole subtree
+        rigidly relative to an inertial frame; the bodies' twists in their own frames, and so
+        the kinetic energy ``1/2 q'^T M(q) q'``, do not change with that coordinate (the joint's
+        own motion commutes with its axis). For a serial arm that is the first joint (revolute or
+        prismatic), together with a rotor mounted on the base that follows it.
+        """
+        pm = self.pin_model
+        ignored = np.zeros(self.nq, dtype=bool)
+        primary = dict(zip(pm.mimicking_joints, pm.mimicked_joints, strict=True))
+        parents_of: dict[int, list[int]] = {k: [] for k in range(self.nq)}
+        for j in range(1, pm.njoints):
+            joint = pm.joints[primary.get(j, j)]
+            if joint.nq == 1:
+                parents_of[joint.idx_q].append(pm.parents[j])
+            else:  # a coordinate of several dimensions: never claim independence
+                for k in range(joint.idx_q, joint.idx_q + joint.nq):
+                    parents_of[k].append(-1)
+        for k, parents in parents_of.items():
+            ignored[k] = bool(parents) and all(p == 0 for p in parents)
+        return ignored
 
     # -- dynamics --------------------------------------------------------------------------
     def mass_matrix(self, q: np.ndarray) -> np.ndarray:
