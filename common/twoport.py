@@ -15,6 +15,9 @@ controller absolutely stable?*  It works in the frequency domain on ``s = iω`` 
 
       python -m common.twoport --mass 0.5 --model-mass 0.505 --kv 30 --damping 0 [--json]
 
+  which exits 0 for an absolutely stable design, 1 for one that is not, 2 for bad arguments,
+  and 130 / 143 when stopped by SIGINT (Ctrl-C) / SIGTERM (``--help`` says the same);
+
 2-port sign convention (Fig. 3): ``F_d`` drives the actuator port and ``F_e`` is the force the
 robot applies on the environment, so
 
@@ -34,7 +37,18 @@ import argparse
 import json
 import logging
 import math
+import signal
 import sys
+
+if __name__ == "__main__":  # the command line: a stop signal ends the job, without a traceback
+
+    def _stop(signum, _frame):
+        print(f"python -m common.twoport: stopped by {signal.Signals(signum).name}",
+              file=sys.stderr)
+        raise SystemExit(128 + signum)
+
+    signal.signal(signal.SIGINT, _stop)
+    signal.signal(signal.SIGTERM, _stop)
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -607,11 +621,20 @@ def _grid_points(text: str) -> int:
     return value
 
 
+EXIT_STATUS = """exit status:
+  0    absolutely stable (K >= 1 and Y11, Y22 positive real on the grid, to rounding)
+  1    not absolutely stable
+  2    bad arguments
+  130  stopped by SIGINT (Ctrl-C), 143 by SIGTERM"""
+
+
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m common.twoport",
         description="Absolute stability of rigid 1-DOF model-based force control "
         "(Hart & Niemeyer eqs. 9, 10, 25-28). SI units.",
+        epilog=EXIT_STATUS,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument(
         "--mass",
@@ -669,6 +692,17 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _rollett_text(verdict: StabilityVerdict) -> str:
+    """K_min with its verdict: K >= 1 is met up to the rounding ``RELATIVE_TOLERANCE`` allows
+    (a rigid MBFC has K = 1 exactly, computed as 1 - 2e-16)."""
+    k, at = verdict.rollett_k_min, f"at omega = {verdict.rollett_k_min_omega:.6g} rad/s"
+    if abs(k - 1.0) <= RELATIVE_TOLERANCE:
+        return f"1 to rounding ({k - 1.0:+.1e} {at}): K >= 1 met"
+    if k >= 1.0:
+        return f"{k:.9g} ({at}): K >= 1 met"
+    return f"{k:.9g} < 1 ({at}): K >= 1 NOT met"
+
+
 def _human_report(report: TwoPortReport) -> str:
     verdict = report.verdict
     w = report.omega
@@ -682,9 +716,7 @@ def _human_report(report: TwoPortReport) -> str:
         f"  velocity gain K_v     = {report.kv:.6g}",
         f"  viscous friction b    = {report.damping:.6g}",
         f"  frequency grid        = {w.size} points, {w[0]:.6g} ... {w[-1]:.6g} rad/s",
-        f"  Rollett K_min (eq. 9) = {verdict.rollett_k_min:.12g}"
-        f"  (K_min - 1 = {verdict.rollett_k_min - 1.0:.2g}"
-        f" at omega = {verdict.rollett_k_min_omega:.6g} rad/s; need K >= 1)",
+        f"  Rollett K_min (eq. 9) = {_rollett_text(verdict)}",
         f"  phase Y11 (eq. 10)    = [{phase_11.min():.6g}, {phase_11.max():.6g}] deg",
         f"  phase Y22 (eq. 10)    = [{phase_22.min():.6g}, {phase_22.max():.6g}] deg"
         "  (need within +-90)",
@@ -700,7 +732,8 @@ def _human_report(report: TwoPortReport) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Command line entry point; returns the exit status (2 for bad arguments)."""
+    """Command line entry point; returns the exit status (``EXIT_STATUS``: 0 absolutely stable,
+    1 not, 2 bad arguments)."""
     parser = _parser()
     try:
         args = parser.parse_args(argv)
@@ -726,7 +759,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         plot_mbfc_bode(args.plot, args.mass, args.model_mass, args.kv, args.damping, omega)
         if not args.json:
             print(f"Bode plot written to {args.plot}")
-    return 0
+    return 0 if report.absolutely_stable else 1
 
 
 if __name__ == "__main__":

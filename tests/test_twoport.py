@@ -365,7 +365,7 @@ def run_cli(*args):
 
 @pytest.mark.parametrize(("model_mass", "stable"), [("0.505", True), ("0.45", False)])
 def test_cli_json_for_the_representative_cases(capsys, model_mass, stable):
-    assert main([*REPRESENTATIVE, "--model-mass", model_mass, "--json"]) == 0
+    assert main([*REPRESENTATIVE, "--model-mass", model_mass, "--json"]) == (0 if stable else 1)
     out = capsys.readouterr().out
     summary = json.loads(out)
     assert out.strip().count("\n") == 0
@@ -395,11 +395,15 @@ def test_cli_json_for_the_representative_cases(capsys, model_mass, stable):
     ("model_mass", "verdict"), [("0.505", "ABSOLUTELY STABLE"), ("0.45", "NOT absolutely stable")]
 )
 def test_cli_human_verdict(capsys, model_mass, verdict):
-    assert main([*REPRESENTATIVE, "--model-mass", model_mass]) == 0
+    expected = 1 if verdict.startswith("NOT") else 0
+    assert main([*REPRESENTATIVE, "--model-mass", model_mass]) == expected
     out = capsys.readouterr().out
     last_lines = out.strip().splitlines()
     assert verdict in out
     assert "eq. 28 bound" in out and "K_min" in out
+    # rigid MBFC has K = 1 exactly; computed as 1 - 2e-16 it is met, not "need K >= 1"
+    (rollett,) = (line for line in last_lines if "Rollett" in line)
+    assert "1 to rounding" in rollett and "K >= 1 met" in rollett, rollett
     if verdict.startswith("NOT"):
         assert "ABSOLUTELY STABLE" not in out
         assert "Y11 is not positive real" in out and "rad/s" in last_lines[-1]
@@ -434,10 +438,28 @@ def test_cli_as_module_process():
     good = run_cli(*REPRESENTATIVE, "--model-mass", "0.505", "--json")
     assert good.returncode == 0, good.stderr
     assert json.loads(good.stdout)["absolutely_stable"] is True
+    unstable = run_cli(*REPRESENTATIVE, "--model-mass", "0.45")
+    assert unstable.returncode == 1, unstable.stderr
+    assert "NOT absolutely stable" in unstable.stdout
     bad = run_cli("--mass", "-1", "--model-mass", "1")
     assert bad.returncode == 2
     assert "--mass" in bad.stderr and "must be > 0" in bad.stderr
     assert "Traceback" not in bad.stderr
+
+
+def test_rollett_verdict_text_has_a_tolerance():
+    def verdict(k):
+        return twoport.StabilityVerdict(k >= 1 - twoport.RELATIVE_TOLERANCE, k, 3.0, -90.0, 1.0,
+                                        -89.0, 2.0, ())
+
+    assert "K >= 1 met" in twoport._rollett_text(verdict(1.0 - 2.2e-16))
+    assert "K >= 1 met" in twoport._rollett_text(verdict(1.5))
+    assert "NOT met" in twoport._rollett_text(verdict(0.99))
+
+
+def test_cli_help_documents_the_exit_statuses():
+    out = run_cli("--help").stdout
+    assert "exit status" in out and "130" in out and "143" in out and "not absolutely" in out
 
 
 def test_cli_plot_writes_png(tmp_path, capsys):
