@@ -1,9 +1,16 @@
 """The shared body of the master and slave processes: CLI, HAL, Zenoh link, 1 kHz loop, exit.
 
 ``python -m slave`` and ``python -m master`` differ only in their node class and a few
-options; both are :func:`run` here. Ctrl-C or SIGTERM stops the loop within a cycle; the node
-then turns the torque off, closes the HAL and the Zenoh session, and the process exits 0.
-Configuration and argument errors exit 2 with a message and touch no hardware.
+options; both are :func:`run` here. Ctrl-C or SIGTERM stops the loop within a cycle (or, during
+start-up, stops the start-up); the node then turns the torque off, closes the HAL and the Zenoh
+session, and the process exits 0, without a traceback. Configuration and argument errors exit 2
+with a message and touch no hardware; a HAL fault while running exits 1 (:data:`EXIT_STATUS`).
+
+Also the stop-signal helpers of the other commands (``python -m sim ...``): :class:`Interrupted`
+and :func:`raise_on_stop_signals`. The rule of every command: a *service* (slave, master,
+``sim can-devices``) stopped by SIGINT or SIGTERM has done its job and exits 0; a *job* that
+produces a result (``sim demo``, ``sim experiments``, ``common.twoport``) was not finished and
+exits 128 + the signal, 130 for SIGINT and 143 for SIGTERM, as a shell reports it.
 """
 
 from __future__ import annotations
@@ -24,6 +31,66 @@ from common.transport import Link, Side, TransportError, ZenohSettings, add_zeno
 
 logger = logging.getLogger(__name__)
 
+__all__ = ["EXIT_STATUS", "Interrupted", "build_parser", "raise_on_stop_signals", "run",
+           "worker_ignores_stop_signals"]
+
+#: The documented exit statuses of ``python -m slave`` and ``python -m master``.
+EXIT_STATUS = """exit status:
+  0  stopped after --duration, or by SIGINT (Ctrl-C) or SIGTERM: torque off, HAL and Zenoh
+     session closed (a signal during start-up stops the start-up the same way)
+  1  the HAL faulted while running
+  2  bad arguments or configuration (refused gains included); no torque was commanded"""
+
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+class Interrupted(BaseException):
+    """SIGINT or SIGTERM arrived (see :func:`raise_on_stop_signals`).
+
+    A ``BaseException``, like ``KeyboardInterrupt``: ``except Exception`` does not swallow it,
+    and ``finally`` blocks run as it unwinds. ``exit_status`` is ``128 + signum``.
+    """
+
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = signum
+
+    @property
+    def exit_status(self) -> int:
+        return 128 + self.signum
+
+    def __str__(self) -> str:
+        return f"interrupted by {signal.Signals(self.signum).name}"
+
+
+def raise_on_stop_signals() -> None:
+    """From now on the first SIGINT or SIGTERM raises :class:`Interrupted` in the main thread.
+
+    Later ones are logged and otherwise ignored, so the clean-up the first one unwinds through
+    (terminating children, closing files) is not cut short by an impatient second Ctrl-C. The
+    handlers are Python-level: child processes get the default dispositions back at exec.
+    """
+    seen: list[int] = []
+
+    def handler(signum, _frame):
+        if seen:
+            logger.info("signal %d again: already stopping", signum)
+            return
+        seen.append(signum)
+        raise Interrupted(signum)
+
+    for sig in STOP_SIGNALS:
+        signal.signal(sig, handler)
+
+
+def worker_ignores_stop_signals() -> None:
+    """Initializer of a worker process: SIGINT ignored (a Ctrl-C reaches the whole process
+    group; the parent decides and ends its workers), SIGTERM back to its default (the parent
+    ends a worker with it), and both unblocked if the parent blocked them while forking."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)
+
 
 def positive(value: str) -> float:
     try:
@@ -36,7 +103,8 @@ def positive(value: str) -> float:
 
 
 def build_parser(side: str) -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog=f"python -m {side}")
+    parser = argparse.ArgumentParser(prog=f"python -m {side}", epilog=EXIT_STATUS,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--hal", required=True, choices=hal_registry.backend_names(side),
                         help="hardware backend")
     parser.add_argument("--config", metavar="FILE", help="node config (TOML); [sim] for --hal sim")
@@ -73,6 +141,28 @@ def run(side: str, node_class, argv: list[str] | None = None, add_arguments=None
     args = parser.parse_args(argv)
     logging.basicConfig(level=args.log_level,
                         format=f"%(asctime)s {side} %(levelname)s %(name)s: %(message)s")
+    # A stop signal during start-up unwinds the start-up (Interrupted); once the loop runs it
+    # stops the loop within a cycle; after that it is only logged.
+    phase = {"now": "starting", "loop": None}
+
+    def on_signal(signum, _frame):
+        if phase["now"] == "starting":
+            phase["now"] = "stopping"
+            raise Interrupted(signum)
+        logger.info("signal %d: stopping", signum)
+        if phase["loop"] is not None:
+            phase["loop"].stop()
+
+    for sig in STOP_SIGNALS:
+        signal.signal(sig, on_signal)
+    try:
+        return _run(side, node_class, parser, args, hal_arguments, phase)
+    except Interrupted as exc:
+        logger.info("%s: stopped during start-up", exc)
+        return 0
+
+
+def _run(side, node_class, parser, args, hal_arguments, phase) -> int:
     try:
         config, sim_scenario = load_node_config(args.config)
         if args.robot:
@@ -97,36 +187,51 @@ def run(side: str, node_class, argv: list[str] | None = None, add_arguments=None
     except (hal_registry.HalError, ConfigError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    link = node = None
     try:
-        link = Link(Side(side), config.robot, settings)
-    except (TransportError, TransportConfigError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    capacity = 0
-    if args.record:
-        capacity = int((args.duration or 600.0) / config.control.period) + 1000
-    node = node_class(config, hal, link, record_capacity=capacity)
-    loop = RateLoop(node.step, config.control.period, history=2000, spin_s=args.spin_us * 1e-6)
-    node.loop = loop
+        try:
+            link = Link(Side(side), config.robot, settings)
+        except (TransportError, TransportConfigError) as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        capacity = 0
+        if args.record:
+            capacity = int((args.duration or 600.0) / config.control.period) + 1000
+        try:
+            node = node_class(config, hal, link, record_capacity=capacity)
+        except (ConfigError, hal_registry.HalError, ValueError) as exc:
+            # e.g. gains that break MBFC's discrete passivity bound, refused at construction
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        loop = RateLoop(node.step, config.control.period, history=2000,
+                        spin_s=args.spin_us * 1e-6)
+        node.loop = loop
+        configure_realtime(priority=args.realtime_priority, lock_memory=args.lock_memory,
+                           cpus=args.cpu)
+        return _serve(side, config, args, hal, link, node, loop, settings, phase)
+    finally:
+        if node is None:  # the node's shutdown did not run: close what was opened
+            if hal.state is not hal_registry.LifecycleState.UNCONFIGURED:
+                hal.cleanup()
+            if link is not None:
+                link.close()
 
-    def on_signal(signum, _frame):
-        logger.info("signal %d: stopping", signum)
-        loop.stop()
 
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
-    configure_realtime(priority=args.realtime_priority, lock_memory=args.lock_memory,
-                       cpus=args.cpu)
+def _serve(side, config, args, hal, link, node, loop, settings, phase) -> int:
     code = 0
     try:
         node.start()
         logger.info("%s up: robot %s, law %s, MBFC %s, HAL %s, %s", side, config.robot,
                     config.law, "on" if config.mbfc else "off", args.hal, settings.describe())
-        loop.run(duration_s=args.duration)
+        phase["loop"] = loop
+        if phase["now"] == "starting":
+            phase["now"] = "running"
+            loop.run(duration_s=args.duration)
     except hal_registry.HalError as exc:
         logger.error("HAL: %s", exc)
         code = 1
     finally:
+        phase["now"] = "stopping"
         extra_meta = {"wall_x": getattr(hal, "wall_x", float("nan"))}
         node.shutdown()
         stats = loop.stats()

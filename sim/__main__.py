@@ -1,4 +1,13 @@
-"""Command line of the simulated world: ``python -m sim experiments`` and ``python -m sim demo``."""
+"""Command line of the simulated world: ``python -m sim experiments``, ``demo``, ``can-devices``.
+
+Exit statuses (every command, also in its ``--help``): 0 done; 1 the command ran and failed (a
+diverged lockstep run, a demo process that failed); 2 bad arguments or configuration (gains
+that break MBFC's discrete passivity bound included), nothing run. SIGINT (Ctrl-C) and SIGTERM
+stop any command cleanly, without a traceback, its child processes (demo: master, slave,
+device emulators; experiments: the workers) ended and reaped, within about 3 s: ``experiments``
+and ``demo`` were not finished and exit 130 (SIGINT) or 143 (SIGTERM); ``can-devices``, a
+service that runs until it is stopped, exits 0.
+"""
 
 from __future__ import annotations
 
@@ -8,23 +17,46 @@ import sys
 import time
 from pathlib import Path
 
+from common.process import Interrupted, raise_on_stop_signals
 from sim.config import ConfigError, load_config
+
+JOB_EXIT = """exit status:
+  0    done, outputs written
+  1    a run failed (e.g. a lockstep run diverged: non-finite torque or state)
+  2    bad arguments or configuration (e.g. MBFC gains refused), nothing run
+  130  stopped by SIGINT (Ctrl-C), 143 by SIGTERM: children ended, no outputs written"""
+SERVICE_EXIT = """exit status:
+  0  stopped by SIGINT (Ctrl-C), SIGTERM or --duration; buses closed
+  2  bad arguments, configuration or hardware file; nothing started"""
 
 
 def _experiments(args: argparse.Namespace) -> int:
+    from concurrent.futures.process import BrokenProcessPool
+
+    from common.model import ModelError
     from sim import experiments
 
     try:
         config = load_config(args.config)
-    except ConfigError as exc:
+        experiments.check_experiment_gains(config)
+    except (ConfigError, ModelError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     if args.seed is not None:
         import dataclasses
 
         config = dataclasses.replace(config, seed=args.seed)
+    runs = len(experiments.matrix_specs(config))
+    print(f"experiments: {runs} runs of {config.duration:g} s, {args.jobs} job(s)", flush=True)
     started = time.perf_counter()
-    results = experiments.run_matrix(config, jobs=args.jobs, hal=args.hal)
+    try:
+        results = experiments.run_matrix(config, jobs=args.jobs, hal=args.hal)
+    except experiments.RunFailed as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    except BrokenProcessPool as exc:
+        print(f"error: a worker process died: {exc}", file=sys.stderr)
+        return 1
     elapsed = time.perf_counter() - started
     print(experiments.format_table(results))
     paths = experiments.write_outputs(config, results, Path(args.out))
@@ -65,7 +97,17 @@ def _demo(args: argparse.Namespace) -> int:
             import subprocess
 
             argv = [sys.executable, "-m", "sim", *args.argv]
-            return subprocess.run(netns.command_in_private_namespace(argv)).returncode
+            child = subprocess.Popen(netns.command_in_private_namespace(argv))
+            try:
+                return child.wait()
+            except Interrupted as exc:  # pass the stop on, and wait for the child's clean-up
+                child.send_signal(exc.signum)
+                try:
+                    child.wait(timeout=3.0)
+                except subprocess.TimeoutExpired:
+                    child.kill()
+                    child.wait()
+                raise
     elif args.hardware:
         print("error: --hardware goes with --slave-hal can", file=sys.stderr)
         return 2
@@ -164,7 +206,9 @@ def _can_devices(args: argparse.Namespace) -> int:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m sim", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
-    exp = sub.add_parser("experiments", help="run the paper's section 5 impact matrix in lockstep")
+    raw = argparse.RawDescriptionHelpFormatter
+    exp = sub.add_parser("experiments", help="run the paper's section 5 impact matrix in lockstep",
+                         epilog=JOB_EXIT, formatter_class=raw)
     exp.add_argument("--out", default="out/experiments",
                      help="output directory (default: %(default)s)")
     exp.add_argument("--config", help="TOML file overriding any parameter (see README)")
@@ -175,7 +219,11 @@ def main(argv: list[str] | None = None) -> int:
                      "emulated devices in lockstep (can)")
     exp.set_defaults(func=_experiments)
     demo = sub.add_parser("demo", help="master and slave as two processes over Zenoh, in real "
-                          "time: the impact experiment (PP + MBFC, aluminum)")
+                          "time: the impact experiment (PP + MBFC, aluminum)",
+                          epilog=JOB_EXIT.replace("a run failed (e.g. a lockstep run diverged: "
+                                                  "non-finite torque or state)",
+                                                  "the master or slave process failed"),
+                          formatter_class=raw)
     demo.add_argument("--json", metavar="FILE", help="write the summary to FILE")
     demo.add_argument("--out", default="out/demo", help="plot directory (default: %(default)s)")
     demo.add_argument("--duration", type=float, default=5.0,
@@ -194,7 +242,8 @@ def main(argv: list[str] | None = None) -> int:
                       help="node config (TOML) for every process, e.g. [control] period")
     demo.set_defaults(func=_demo)
     dev = sub.add_parser("can-devices", help="emulate the slave's CAN devices (drives, F/T "
-                         "sensor) on the buses of a hardware file, backed by the plant")
+                         "sensor) on the buses of a hardware file, backed by the plant",
+                         epilog=SERVICE_EXIT, formatter_class=raw)
     dev.add_argument("--hardware", required=True, help="hardware description (TOML)")
     dev.add_argument("--config", help="node config (TOML) with the [sim] scenario")
     dev.add_argument("--environment", default="aluminum", help="environment preset")
@@ -210,7 +259,14 @@ def main(argv: list[str] | None = None) -> int:
     if getattr(args, "jobs", 1) < 1:
         parser.error("--jobs must be >= 1")
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    return args.func(args)
+    raise_on_stop_signals()  # can-devices takes the signals over once its devices are up
+    try:
+        return args.func(args)
+    except Interrupted as exc:
+        if args.func is _can_devices:  # a service asked to stop: its normal end
+            return 0
+        print(f"{parser.prog} {args.command}: {exc}, stopped", file=sys.stderr)
+        return exc.exit_status
 
 
 if __name__ == "__main__":

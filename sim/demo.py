@@ -9,6 +9,10 @@ timing of each side, round-trip time and message loss, and the supervisor's tran
 
 Both processes run on one host, so their monotonic clocks are the same clock: the recordings
 line up on ``t_ns`` and one-way latencies can be read from the send timestamps.
+
+However the demo ends -- done, failed, or interrupted (``common.process.Interrupted``, raised by
+SIGINT/SIGTERM in ``python -m sim demo``) -- its child processes are stopped with SIGTERM (they
+turn the torque off and exit), killed if still there after ``STOP_TIMEOUT_S``, and reaped.
 """
 
 from __future__ import annotations
@@ -30,7 +34,10 @@ from sim.experiments import compute_metrics, json_safe  # noqa: F401 - re-export
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["free_port", "start_process", "run_demo", "analyze", "DEFAULT_CAN_HARDWARE"]
+__all__ = ["free_port", "start_process", "stop_processes", "run_demo", "analyze",
+           "DEFAULT_CAN_HARDWARE", "STOP_TIMEOUT_S"]
+
+STOP_TIMEOUT_S = 2.5  # time the children get, all together, to exit after SIGTERM (s)
 
 # the paper robot's drives and sensor on udp_multicast (private namespaces only)
 DEFAULT_CAN_HARDWARE = Path(__file__).resolve().parent / "hardware" / "paper_2dof_udp.toml"
@@ -47,6 +54,23 @@ def start_process(side: str, args: list[str], log_path: Path) -> subprocess.Pope
     log = log_path.open("w")
     return subprocess.Popen([sys.executable, "-m", side, *args], stdout=log,
                             stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+
+
+def stop_processes(procs: list[subprocess.Popen], timeout_s: float = STOP_TIMEOUT_S) -> None:
+    """SIGTERM to every process still running, at once; SIGKILL to those still there after
+    ``timeout_s`` in all; every one reaped."""
+    for proc in procs:
+        if proc.poll() is None:
+            proc.terminate()
+    deadline = time.monotonic() + timeout_s
+    for proc in procs:
+        try:
+            proc.wait(timeout=max(0.0, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            logger.warning("pid %d did not exit %.1f s after SIGTERM: killing it", proc.pid,
+                           timeout_s)
+            proc.kill()
+            proc.wait()
 
 
 def wait_for_line(path: Path, text: str, timeout_s: float) -> bool:
@@ -261,10 +285,7 @@ def run_demo(duration: float = 5.0, out: Path | None = None, port: int | None = 
             master.wait(timeout=duration + 60)
             slave.wait(timeout=duration + 60)
         finally:
-            for proc in reversed(procs):
-                if proc.poll() is None:
-                    proc.terminate()
-                    proc.wait(timeout=10)
+            stop_processes(procs)
         if slave.returncode != 0 or master.returncode != 0:
             raise RuntimeError(f"slave exited {slave.returncode}, master {master.returncode}:\n"
                                + slave_log.read_text()[-2000:] + master_log.read_text()[-2000:])

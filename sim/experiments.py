@@ -23,6 +23,14 @@ Metrics of each run (all from ground truth, not from what the controllers see):
 ``min_slave_port_energy_J``
     minimum over time of ``E(t) = int (F_d^T x_a' - F_e^T x_e') dt`` (eq. 5), the energy that
     flowed into the slave 2-port; it goes negative only if the slave generates energy.
+
+Before any run with MBFC the gain is checked against MBFC's discrete bound
+(:func:`common.mbfc.check_gains`, ``K_v dt < lambda_min(M)``): a gain that breaks it is refused
+with :class:`~common.config.ConfigError`. A run whose torque command or recorded state stops
+being finite has diverged: it raises :class:`RunFailed` rather than report a table of NaN.
+
+With ``jobs > 1`` the runs go to worker processes that ignore SIGINT (a Ctrl-C reaches the
+whole process group; the parent decides) and are terminated when the parent is interrupted.
 """
 
 from __future__ import annotations
@@ -31,6 +39,8 @@ import dataclasses
 import json
 import logging
 import math
+import multiprocessing
+import signal
 import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
@@ -39,7 +49,8 @@ from pathlib import Path
 import numpy as np
 
 from common import model as robot_model
-from common.mbfc import ModelBasedForceController
+from common.mbfc import ModelBasedForceController, check_gains
+from common.process import STOP_SIGNALS, worker_ignores_stop_signals
 from common.teleop import CouplingGains, PeerSignals, make_law
 from sim.config import ExperimentConfig
 from sim.master_device import MasterDevice, Operator
@@ -48,7 +59,12 @@ from sim.plant import SlavePlant
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["RunSpec", "RunResult", "run_one", "run_matrix", "write_outputs", "matrix_specs"]
+__all__ = ["RunSpec", "RunResult", "RunFailed", "check_experiment_gains", "run_one",
+           "run_matrix", "write_outputs", "matrix_specs"]
+
+
+class RunFailed(RuntimeError):
+    """A run diverged: a torque command or a recorded state became NaN or infinite."""
 
 TRACE_FIELDS = (
     "t",  # time (s)
@@ -70,6 +86,9 @@ class RunSpec:
     mbfc: bool
     environment: str
 
+    def describe(self) -> str:
+        return f"{self.architecture}, MBFC {'on' if self.mbfc else 'off'}, {self.environment}"
+
 
 @dataclass
 class RunResult:
@@ -89,6 +108,21 @@ def matrix_specs(config: ExperimentConfig) -> list[RunSpec]:
     ]
 
 
+def check_experiment_gains(config: ExperimentConfig) -> float | None:
+    """MBFC's gain check (:func:`common.mbfc.check_gains`) for the slave robot of ``config``,
+    if any run of the matrix uses MBFC; returns ``lambda_min(M)`` (or ``None``).
+
+    Raises:
+        ConfigError: ``control.kv`` breaks ``K_v dt < lambda_min(M)``.
+        common.model.ModelError: the robot cannot be loaded.
+    """
+    if True not in config.mbfc:
+        return None
+    c = config.control
+    model = robot_model.load(config.slave.robot)
+    return check_gains(model, c.kv, c.period, robot=config.slave.robot, epsilon=c.epsilon)
+
+
 def _run_seed(config: ExperimentConfig, spec: RunSpec) -> np.random.SeedSequence:
     """A seed per run, from the config seed and the run's identity (not its order)."""
     key = f"{spec.architecture}|{spec.mbfc}|{spec.environment}".encode()
@@ -101,7 +135,13 @@ def run_one(config: ExperimentConfig, spec: RunSpec, hal: str = "sim") -> RunRes
     ``hal="can"`` puts the slave behind the CAN HAL and the emulated devices of
     ``sim/hardware/paper_2dof.toml`` (:mod:`sim.can_devices.lockstep`) instead of reading and
     commanding the plant directly.
+
+    Raises:
+        ConfigError: MBFC's gain check refuses ``control.kv`` (:func:`check_experiment_gains`).
+        RunFailed: the run diverged (a non-finite torque command or state).
     """
+    if spec.mbfc:
+        check_experiment_gains(config)
     started = time.perf_counter()
     c = config.control
     period = c.period
@@ -193,6 +233,13 @@ def _run(config, spec, plant, io, slave_model, period, period_ns, n_ticks, m2s_r
         else:
             tau = tau_d
             tau_d_port = tau_d
+        if not math.isfinite(float(tau.sum())):  # NaN or inf: the run has diverged
+            raise RunFailed(
+                f"run {spec.describe()}: non-finite torque command {tau.tolist()} at "
+                f"t = {k * period:.4f} s (joint state q = {q.tolist()}, v = {v.tolist()}); "
+                f"the controller diverged -- with MBFC check K_v dt < lambda_min(M) "
+                f"(common.mbfc.check_gains) and the torque limits"
+            )
         s2m.send(t_ns, PeerSignals(x_s, xd_s, F_e_task))
         # -- master node --
         x_m, xd_m = device.read()
@@ -224,6 +271,11 @@ def _run(config, spec, plant, io, slave_model, period, period_ns, n_ticks, m2s_r
         traces["slave_port_energy"][k] = energy
         traces["in_contact"][k] = 1.0 if truth.in_contact else 0.0
 
+    for name, values in traces.items():
+        bad = np.flatnonzero(~np.isfinite(values))
+        if bad.size:
+            raise RunFailed(f"run {spec.describe()}: {name} became {values[bad[0]]} at "
+                            f"t = {traces['t'][bad[0]]:.4f} s; the simulation diverged")
     metrics = compute_metrics(config, traces)
     metrics = {
         "architecture": spec.architecture,
@@ -291,12 +343,48 @@ def _run_job(args):
 
 
 def run_matrix(config: ExperimentConfig, jobs: int = 1, hal: str = "sim") -> list[RunResult]:
-    """Every run of the matrix; ``jobs > 1`` runs them in worker processes (same results)."""
+    """Every run of the matrix; ``jobs > 1`` runs them in worker processes (same results).
+
+    The gains are checked first (:func:`check_experiment_gains`). Whatever ends the matrix
+    early -- a failed run, ``Interrupted``, ``KeyboardInterrupt`` -- terminates the workers
+    before it propagates.
+
+    Raises:
+        ConfigError: MBFC's gain check refuses ``control.kv``.
+        RunFailed: a run diverged.
+    """
+    check_experiment_gains(config)
     specs = matrix_specs(config)
     if jobs <= 1:
         return [run_one(config, s, hal) for s in specs]
-    with ProcessPoolExecutor(max_workers=jobs) as pool:
-        return list(pool.map(_run_job, [(config, s, hal) for s in specs]))
+    pool = ProcessPoolExecutor(max_workers=min(jobs, len(specs)),
+                               mp_context=multiprocessing.get_context("fork"),
+                               initializer=worker_ignores_stop_signals)
+    try:
+        # The workers fork while the runs are submitted: the stop signals are blocked meanwhile,
+        # so one arriving then is raised here, after the workers exist; they unblock them in
+        # their initializer.
+        previous = signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
+        try:
+            futures = [pool.submit(_run_job, (config, s, hal)) for s in specs]
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+        return [f.result() for f in futures]
+    except BaseException:
+        _terminate_workers(pool)
+        raise
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _terminate_workers(pool: ProcessPoolExecutor) -> None:
+    """SIGTERM to the pool's workers (Python 3.14 has ``terminate_workers`` for this)."""
+    if hasattr(pool, "terminate_workers"):
+        pool.terminate_workers()
+        return
+    for process in list((getattr(pool, "_processes", None) or {}).values()):
+        if process.is_alive():
+            process.terminate()
 
 
 def json_safe(value):
