@@ -15,6 +15,7 @@ import re
 import shlex
 import shutil
 import subprocess
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -442,3 +443,14 @@ def test_sim_env_sets_only_the_hal() -> None:
     assert read_env_file(SYSTEMD_DIR / "sim.env") == {"TWOPORT_HAL": "--hal sim"}
     service = read_service(SYSTEMD_DIR / "twoport-slave.service", SYSTEMD_DIR / "sim.conf")
     assert service.environment_files == ["/etc/twoport/slave.env", "/etc/twoport/sim.env"]
+
+
+@pytest.mark.parametrize("host", HOSTS)
+def test_sim_added_to_the_can_command_line_is_refused(host: str) -> None:
+    """Why the sim variant replaces TWOPORT_HAL: with the hardware file of the default command
+    line, --hal sim is an argument error (exit 2, before any HAL or Zenoh session)."""
+    argv = unit_command(host)[3:] + ["--hal", "sim"]
+    run = subprocess.run([sys.executable, "-m", host, *argv], capture_output=True, text=True,
+                         timeout=60, stdin=subprocess.DEVNULL)
+    assert run.returncode == 2, run.stdout + run.stderr
+    assert "--hardware" in run.stderr, run.stderr
