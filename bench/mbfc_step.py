@@ -3,6 +3,10 @@
 Robots: the 1-DOF linear axis, the paper's 2-DOF arm, Pinocchio's 6-DOF sample manipulator and
 a 7-DOF chain built here (alternating z/y axes, 0.3 m links). Each is timed call by call with
 ``perf_counter_ns`` over random states; the figures are median, p99 and max in microseconds.
+
+Then the start-up gain check of each robot (:func:`common.mbfc.check_gains`: ``lambda_min(M)``
+over the joint range): wall-clock time per call, median and max of ``--check-repeats``, with the
+``lambda_min`` found and the largest admissible ``kv`` at 1 ms.
 """
 
 from __future__ import annotations
@@ -15,7 +19,7 @@ import time
 import numpy as np
 import pinocchio as pin
 
-from common.mbfc import ModelBasedForceController
+from common.mbfc import GAIN_SAFETY_MARGIN, ModelBasedForceController, min_mass_eigenvalue
 from common.model import RobotModel, load
 
 
@@ -69,9 +73,22 @@ def time_step(robot: RobotModel, calls: int, seed: int = 0) -> dict:
             "max_us": float(us.max()), "calls": calls}
 
 
+def time_check(robot: RobotModel, repeats: int) -> dict:
+    """The gain check's cost: min_mass_eigenvalue is all of check_gains' work."""
+    seconds = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        lam, q = min_mass_eigenvalue(robot)
+        seconds.append(time.perf_counter() - t0)
+    return {"median_ms": 1e3 * float(np.median(seconds)), "max_ms": 1e3 * float(max(seconds)),
+            "lambda_min": lam, "at_q": q.tolist(),
+            "max_kv_at_1ms": (1 - GAIN_SAFETY_MARGIN) * lam / 1e-3, "repeats": repeats}
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--calls", type=int, default=20000)
+    parser.add_argument("--check-repeats", type=int, default=5)
     parser.add_argument("--json", help="also write the results to this file")
     args = parser.parse_args()
     results = {}
@@ -80,6 +97,13 @@ def main() -> int:
         r = time_step(robot, args.calls)
         results[name] = r
         print(f"{name:<26} {r['median_us']:>9.1f} {r['p99_us']:>9.1f} {r['max_us']:>9.1f}")
+    print(f"\n{'robot':<26} {'median':>9} {'max':>9} {'lambda_min':>11} {'max kv':>8}"
+          "   (gain check, ms; kg m^2; N m s/rad at 1 ms)")
+    for name, robot in robots().items():
+        r = time_check(robot, args.check_repeats)
+        results[name]["gain_check"] = r
+        print(f"{name:<26} {r['median_ms']:>9.1f} {r['max_ms']:>9.1f} {r['lambda_min']:>11.4g} "
+              f"{r['max_kv_at_1ms']:>8.3g}")
     if args.json:
         with open(args.json, "w") as f:
             json.dump(results, f, indent=2)

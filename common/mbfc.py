@@ -380,7 +380,7 @@ def check_gains(model: RobotModel, kv: float, period: float, *, robot: str,
     admissible = (1.0 - GAIN_SAFETY_MARGIN) * bound / period
     unit = "kg m^2" if all(k == "revolute" for k in model.joint_kinds()) else \
         "kg m^2, kg along prismatic joints"
-    q_text = "[" + ", ".join(f"{x:.3g}" for x in where) + "]"
+    q_text = "[" + ", ".join(f"{x if abs(x) > 1e-9 else 0.0:.3g}" for x in where) + "]"
     loaded = "" if epsilon >= 0 else f" (times 1+epsilon = {1 + epsilon:g}: M_r < M)"
     if kv * period >= bound * (1.0 - 1e-9):  # at the bound, to rounding, is refused too
         raise ConfigError(
