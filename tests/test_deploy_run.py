@@ -6,6 +6,7 @@ What each test runs is what the guide says, read from the guide and the deploy f
   then only moves the port from 7447 to a free one (a unique port per test) and, in the TLS
   configs, points each ``/etc/twoport/tls/...`` path at the file the guide installs there;
 * the certificates are made by ``deploy/tls/make-certs.sh --slave-ip 127.0.0.1``;
+* step 4's two command lines are run as written (from the edited copy of the clone);
 * master and slave are started with the command line of their systemd unit, built from its
   ``ExecStart``, environment files and drop-ins as systemd expands them (test_deploy_guide),
   with the installed paths replaced by the local copies and the venv's python by this one;
@@ -25,6 +26,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import shlex
 import shutil
 import signal
 import subprocess
@@ -35,6 +37,8 @@ from pathlib import Path
 import pytest
 import zenoh
 from test_deploy_guide import (
+    CLONE,
+    HOSTS,
     MAKE_CERTS,
     PLACEHOLDER_SLAVE,
     VENV_PYTHON,
@@ -97,11 +101,23 @@ class Site:
         return local
 
 
-class Unit:
-    """A process started with the command line of twoport-HOST.service (+ drop-ins)."""
+class Process:
+    """One master or slave process, its log in a file."""
 
-    def __init__(self, host: str, variant: tuple[str, ...], site: Site, tmp: Path):
+    def __init__(self, host: str, argv: list[str], cwd: Path, tmp: Path,
+                 env: dict[str, str] | None = None):
         self.host = host
+        self.argv = argv
+        self.log = tmp / f"{host}.log"
+        with self.log.open("w") as log:
+            self.popen = subprocess.Popen(
+                without_capabilities(argv), cwd=cwd, stdout=log, stderr=subprocess.STDOUT,
+                stdin=subprocess.DEVNULL, env={**os.environ, **(env or {})},
+            )
+
+    @classmethod
+    def unit(cls, host: str, variant: tuple[str, ...], site: Site, tmp: Path) -> Process:
+        """The command line of twoport-HOST.service with the drop-ins of ``variant``."""
         argv = unit_command(host, variant, resolve=lambda p: site.resolve(host, p))
         assert argv[0] == VENV_PYTHON
         local = [sys.executable]
@@ -111,17 +127,20 @@ class Unit:
             elif word.startswith("/etc/"):
                 word = str(site.resolve(host, word))
             local.append(word)
-        self.argv = local
-        service = read_service(Path(site.src / "deploy/systemd" / f"twoport-{host}.service"))
-        workdir = tmp / f"state-{host}"  # WorkingDirectory=/var/lib/twoport (StateDirectory)
-        workdir.mkdir()
+        service = read_service(site.src / "deploy" / "systemd" / f"twoport-{host}.service")
         assert service.working_directory == "/var/lib/twoport"
-        self.log = tmp / f"{host}.log"
-        with self.log.open("w") as log:
-            self.popen = subprocess.Popen(
-                without_capabilities(local), cwd=workdir, stdout=log, stderr=subprocess.STDOUT,
-                stdin=subprocess.DEVNULL, env={**os.environ, **service.environment},
-            )
+        workdir = tmp / f"state-{host}"  # the unit's StateDirectory
+        workdir.mkdir()
+        return cls(host, local, workdir, tmp, service.environment)
+
+    @classmethod
+    def by_hand(cls, host: str, command: str, site: Site, tmp: Path) -> Process:
+        """A guide line ``cd /opt/twoport/src && /opt/twoport/venv/bin/python -m HOST ...``."""
+        cd, _, rest = command.partition(" && ")
+        assert cd == f"cd {CLONE}", command
+        argv = shlex.split(rest)
+        assert argv[:3] == [VENV_PYTHON, "-m", host], command
+        return cls(host, [sys.executable, *argv[1:]], site.src, tmp)
 
     def text(self) -> str:
         return self.log.read_text(errors="replace")
@@ -138,9 +157,9 @@ class Unit:
         raise AssertionError(f"{self.host}: no {pattern!r} (exit {self.popen.poll()}):\n"
                              f"{self.text()}")
 
-    def stop(self) -> int:
-        """``systemctl stop``: SIGTERM (KillSignal=SIGTERM)."""
-        self.popen.send_signal(signal.SIGTERM)
+    def stop(self, signum: int = signal.SIGTERM) -> int:
+        """``systemctl stop`` (KillSignal=SIGTERM), or Ctrl-C with SIGINT."""
+        self.popen.send_signal(signum)
         return self.popen.wait(timeout=STOP_TIMEOUT)
 
     def kill(self) -> None:
@@ -151,19 +170,20 @@ class Unit:
 
 @pytest.fixture
 def units():
-    started: list[Unit] = []
+    started: list[Process] = []
     yield started
     for unit in started:
         unit.kill()
 
 
-def start(units: list[Unit], host: str, variant: tuple[str, ...], site: Site, tmp: Path) -> Unit:
-    unit = Unit(host, variant, site, tmp)
+def start(units: list[Process], host: str, variant: tuple[str, ...], site: Site,
+          tmp: Path) -> Process:
+    unit = Process.unit(host, variant, site, tmp)
     units.append(unit)
     return unit
 
 
-def run_pair(units: list[Unit], variant: tuple[str, ...], site: Site, tmp: Path,
+def run_pair(units: list[Process], variant: tuple[str, ...], site: Site, tmp: Path,
              between=None) -> None:
     """Slave, then master, with ``variant``; both must come up on --hal sim and see each
     other; ``between(slave)`` runs while only the slave is up. Both stop cleanly."""
@@ -183,6 +203,24 @@ def run_pair(units: list[Unit], variant: tuple[str, ...], site: Site, tmp: Path,
     for unit in (slave, master):
         assert re.search(rf"^.*{unit.host} stopped: \d+ cycles", unit.text(), re.M), unit.text()
         assert "Traceback" not in unit.text(), unit.text()
+
+
+def test_step_4_by_hand(tmp_path: Path, units) -> None:
+    """Step 4's two lines as written (plain TCP, --hal sim, relative config paths): each logs
+    that it is up and its peer; Ctrl-C stops the master cleanly and the slave sees it go."""
+    site = Site(tmp_path, free_port())
+    lines = {host: one_command(guide_section(4), f"-m {host} ", host) for host in HOSTS}
+    slave = Process.by_hand("slave", lines["slave"], site, tmp_path)
+    units.append(slave)
+    master = Process.by_hand("master", lines["master"], site, tmp_path)
+    units.append(master)
+    for process, peer in ((slave, "master"), (master, "slave")):
+        up = process.wait_for(rf"{process.host} up: .*$", UP_TIMEOUT).group(0)
+        assert "HAL sim" in up, up
+        process.wait_for(rf"{peer} peer appeared", PEER_TIMEOUT)
+    assert master.stop(signal.SIGINT) == 0, master.text()
+    slave.wait_for(r"master peer disappeared", PEER_TIMEOUT)
+    assert slave.stop(signal.SIGINT) == 0, slave.text()
 
 
 def test_units_with_the_sim_dropin_run_and_talk(tmp_path: Path, units) -> None:
@@ -253,7 +291,7 @@ def test_tls_units_and_the_guides_openssl_checks(tmp_path: Path, units) -> None:
     certs = make_certs(tmp_path)
     site = Site(tmp_path, port, certs)
 
-    def checks(slave: Unit) -> None:
+    def checks(slave: Process) -> None:
         accepted, refused = check_with_certificate(port), check_without_certificate(port)
         # The first check would catch a refusal: without the certificate it shows the alert.
         no_cert = accepted.replace(" -cert master.crt -key master.key", "")
