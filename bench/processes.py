@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from common.messages import Flags, MasterState, Mode, decode, encode
+from common.messages import Flags, MasterState, Mode, decode, encode, new_stream_id
 from sim.demo import run_demo
 from sim.experiments import json_safe
 
@@ -35,7 +35,8 @@ PHASES = ("HAL read", "kinematics+receive+supervisor+law", "MBFC", "HAL write (s
 
 
 def codec_cost(calls: int = 20000) -> dict:
-    msg = MasterState(seq=1, t_ns=123456789, x=(0.1, -0.2), xdot=(0.01, 0.02), force=(1.5, -2.0),
+    msg = MasterState(stream_id=new_stream_id(), seq=1, t_ns=123456789, x=(0.1, -0.2),
+                      xdot=(0.01, 0.02), force=(1.5, -2.0),
                       mode=Mode.ENGAGED, flags=Flags.DEADMAN | Flags.ENGAGE_REQUEST)
     data = encode(msg)
     enc, dec = np.empty(calls), np.empty(calls)

@@ -136,7 +136,10 @@ class SupervisorConfig:
     passivity_threshold_J: float = 0.02  # slave-port energy deficit that triggers damping (J)
     max_added_damping: float = 40.0  # most damping the passivity controller adds (N s/m)
     late_hold_ms: float = 10.0  # a cycle this late puts the slave in HOLD (ms)
-    clean_before_engage_ms: float = 100.0  # valid input needed before (re)engaging (ms)
+    clean_before_engage_ms: float = 100.0  # live input needed before (re)engaging (ms)
+    max_round_trip_ms: float = 100.0  # a peer message must echo ours sent this recently (ms)
+    engage_max_speed: float = 0.01  # master handle speed above which no engagement (m/s)
+    stream_window_ms: float = 500.0  # a second peer stream heard this recently: conflict (ms)
     status_rate_hz: float = 20.0  # rate of the status message (Hz)
 
     def validate(self, key: str = "supervisor") -> None:
@@ -149,6 +152,9 @@ class SupervisorConfig:
         check(self.late_hold_ms > 0, f"{key}.late_hold_ms", "must be > 0")
         check(self.clean_before_engage_ms >= 0, f"{key}.clean_before_engage_ms", "must be >= 0")
         check(0 < self.status_rate_hz <= 200, f"{key}.status_rate_hz", "must be in (0, 200]")
+        check(self.max_round_trip_ms > 0, f"{key}.max_round_trip_ms", "must be > 0")
+        check(self.engage_max_speed > 0, f"{key}.engage_max_speed", "must be > 0")
+        check(self.stream_window_ms > 0, f"{key}.stream_window_ms", "must be > 0")
 
 
 @dataclass(frozen=True)

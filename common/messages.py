@@ -1,11 +1,15 @@
 """MessagePack wire format of the state messages the master and the slave exchange every period.
 
 Two messages cross the network at 1 kHz: :class:`MasterState` (master -> slave) and
-:class:`SlaveState` (slave -> master). Each is a positional MessagePack array of 14 elements
+:class:`SlaveState` (slave -> master). Each is a positional MessagePack array of 15 elements
 (``docs/wire-format.md`` gives the byte-level layout, the limits and an example)::
 
-    [version, kind, seq, t_ns, echo_seq, echo_t_ns, echo_hold_ns,
+    [version, kind, stream_id, seq, t_ns, echo_seq, echo_t_ns, echo_hold_ns,
      mode, flags, x, xdot, force, energy_out_J, energy_in_J]
+
+``stream_id`` is a random 64-bit number each sending process draws once at start
+(:func:`new_stream_id`): it tells two publishers on one key apart, whatever their sequence
+numbers, and a restarted process from its previous life.
 
 Timestamps are integer nanoseconds of the *sender's* monotonic clock; the clocks of the two
 machines are never compared. Each message echoes the newest peer message its sender has accepted
@@ -16,10 +20,12 @@ machines are never compared. Each message echoes the newest peer message its sen
     RTT = t_receive_now - echo_t_ns - echo_hold_ns
 
 :func:`decode` validates everything (version, kind, types, lengths, finiteness, magnitudes) and
-raises :class:`MessageError`, and only that, for any input. :class:`Receiver` is the pure
-(no I/O) receiving end: it decodes, drops stale or replayed sequence numbers, counts every
-rejection by :class:`Reason`, keeps the newest accepted message and builds the echo fields of the
-next outgoing message.
+raises :class:`MessageError`, and only that, for any input; it never formats an untrusted value
+into its message (only types, lengths and bounded integers). :class:`Receiver` is the receiving
+end, without I/O and safe to call from the transport's callback thread: it decodes, couples to
+exactly one stream, drops stale or replayed sequence numbers, reports a second publisher as a
+conflict, counts every rejection by :class:`Reason`, keeps the newest accepted message and
+builds the echo fields of the next outgoing message.
 """
 
 from __future__ import annotations
@@ -28,6 +34,8 @@ import logging
 import math
 import numbers
 import operator
+import os
+import threading
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from enum import Enum, IntEnum, IntFlag
@@ -40,6 +48,8 @@ logger = logging.getLogger(__name__)
 __all__ = [
     "SCHEMA_VERSION",
     "NO_ECHO",
+    "LIVE_FLAGS",
+    "new_stream_id",
     "MAX_MESSAGE_BYTES",
     "MessageKind",
     "Mode",
@@ -58,8 +68,9 @@ __all__ = [
     "Receiver",
 ]
 
-SCHEMA_VERSION = 1
-"""Version of the wire format; element 0 of every message. Bumped on any incompatible change."""
+SCHEMA_VERSION = 2
+"""Version of the wire format; element 0 of every message. Bumped on any incompatible change
+(version 2 added ``stream_id``, element 2)."""
 
 NO_ECHO = -1
 """``echo_seq`` of a message whose sender has not accepted any peer message yet."""
@@ -67,7 +78,15 @@ NO_ECHO = -1
 MAX_MESSAGE_BYTES = 1024
 """Longest accepted encoded message (a 6-D state is about 220 bytes)."""
 
-_N_FIELDS = 14
+
+def new_stream_id() -> int:
+    """A random stream id (1 .. 2**64-1) for one sending process, drawn once at its start."""
+    while True:
+        value = int.from_bytes(os.urandom(8), "big")
+        if value:
+            return value
+
+_N_FIELDS = 15
 _UINT64_MAX = 2**64 - 1
 _INT64_MAX = 2**63 - 1
 
@@ -89,14 +108,23 @@ class Mode(IntEnum):
 
 
 class Flags(IntFlag):
-    """Bit field of the sender (element 8). Unknown bits are rejected by :func:`decode`."""
+    """Bit field of the sender (element 9). Unknown bits are rejected by :func:`decode`.
+
+    ``DEADMAN`` is a level: a person holds the switch at the time of this message.
+    ``ENGAGE_REQUEST`` is the master asking for the coupling; the slave couples only while both
+    are set, and a new engagement needs the pair to be seen cleared and set again
+    (``docs/wire-format.md``, "Dead-man and engagement").
+    """
 
     NONE = 0
-    DEADMAN = 1 << 0  # master: the operator holds the dead-man switch
-    ENGAGE_REQUEST = 1 << 1  # master: the operator asks to (re-)engage the coupling
+    DEADMAN = 1 << 0  # master: a person holds the dead-man switch now
+    ENGAGE_REQUEST = 1 << 1  # master: asks to (re-)engage the coupling (only with DEADMAN)
     TORQUE_ON = 1 << 2  # the sender's drives are enabled (HAL ACTIVE)
     FAULT = 1 << 3  # the sender has a latched fault
 
+
+LIVE_FLAGS = Flags.DEADMAN | Flags.ENGAGE_REQUEST
+"""Both must be set in a master message for the slave to couple (or stay coupled)."""
 
 _KNOWN_FLAG_BITS = int(Flags.DEADMAN | Flags.ENGAGE_REQUEST | Flags.TORQUE_ON | Flags.FAULT)
 _FLAGS_BY_VALUE = tuple(Flags(value) for value in range(_KNOWN_FLAG_BITS + 1))
@@ -118,6 +146,9 @@ class Reason(Enum):
     MAGNITUDE = "magnitude"  # a float beyond its Limits
     STALE = "stale"  # Receiver: sequence number below the newest accepted (out of order)
     DUPLICATE = "duplicate"  # Receiver: sequence number equal to the newest accepted (replay)
+    JUMP = "jump"  # Receiver: sequence number implausibly far ahead of the newest accepted
+    OTHER_STREAM = "other-stream"  # Receiver: a valid message of a stream it is not coupled to
+    INTERNAL = "internal"  # Receiver: an unexpected error while handling the message
 
 
 class MessageError(ValueError):
@@ -161,6 +192,7 @@ class StateMessage:
 
     KIND: ClassVar[MessageKind]
 
+    stream_id: int  # the sending process's random stream id, 1 .. 2**64-1 (new_stream_id())
     seq: int  # sequence number of the sender, +1 per message sent (uint64)
     t_ns: int  # send time, sender's monotonic clock (ns)
     x: tuple[float, ...]  # task-space position (m)
@@ -217,14 +249,14 @@ _UNPACK_OPTIONS = {
 
 def _check_int(name: str, value: object, low: int, high: int) -> None:
     if type(value) is not int:
-        raise MessageError(Reason.TYPE, f"{name} must be an integer, got {type(value).__name__}")
+        raise MessageError(Reason.TYPE, f"{name} must be an integer, got {_type_name(value)}")
     if not low <= value <= high:
         raise MessageError(Reason.VALUE, f"{name}={value} outside [{low}, {high}]")
 
 
 def _check_float(name: str, value: object, limit: float) -> None:
     if type(value) is not float:
-        raise MessageError(Reason.TYPE, f"{name} must be a float, got {type(value).__name__}")
+        raise MessageError(Reason.TYPE, f"{name} must be a float, got {_type_name(value)}")
     if not -limit <= value <= limit:  # also false for NaN
         if math.isfinite(value):
             raise MessageError(Reason.MAGNITUDE, f"|{name}|={abs(value):g} exceeds {limit:g}")
@@ -233,7 +265,7 @@ def _check_float(name: str, value: object, limit: float) -> None:
 
 def _check_vector(name: str, vector: object, limit: float, dim: int, max_dim: int) -> None:
     if type(vector) is not tuple:
-        raise MessageError(Reason.TYPE, f"{name} must be an array, got {type(vector).__name__}")
+        raise MessageError(Reason.TYPE, f"{name} must be an array, got {_type_name(vector)}")
     if len(vector) != dim:
         raise MessageError(Reason.LENGTH, f"{name} has {len(vector)} axes, expected {dim}")
     if not 1 <= dim <= max_dim:
@@ -247,22 +279,37 @@ def _check_vector(name: str, vector: object, limit: float, dim: int, max_dim: in
         _check_float(f"{name}[{index}]", value, limit)
 
 
+def _type_name(value: object) -> str:
+    """The MessagePack-level type of an untrusted value, never its contents."""
+    return _TYPE_NAMES.get(type(value), "other")
+
+
+_TYPE_NAMES = {int: "integer", float: "float", str: "string", bytes: "binary", tuple: "array",
+               dict: "map", bool: "bool", type(None): "nil", msgpack.ExtType: "extension"}
+
+
 def _check_wire(obj: object, kind: int, limits: Limits, dim: int | None) -> None:
-    """Validate an unpacked message (a tuple); raise MessageError."""
+    """Validate an unpacked message (a tuple); raise MessageError.
+
+    Error messages name types, lengths and integers only: an untrusted value is never
+    formatted (a ``repr`` of a deeply nested array raises RecursionError).
+    """
     if type(obj) is not tuple:
-        raise MessageError(Reason.TYPE, f"message must be an array, got {type(obj).__name__}")
+        raise MessageError(Reason.TYPE, f"message must be an array, got {_type_name(obj)}")
     if not obj:
         raise MessageError(Reason.LENGTH, "message is an empty array")
     version = obj[0]
     if type(version) is not int or version != SCHEMA_VERSION:
-        raise MessageError(Reason.VERSION, f"schema version {version!r}, expected {SCHEMA_VERSION}")
+        got = version if type(version) is int else _type_name(version)
+        raise MessageError(Reason.VERSION, f"schema version {got}, expected {SCHEMA_VERSION}")
     if len(obj) < 2 or type(obj[1]) is not int or obj[1] != kind:
-        got = obj[1] if len(obj) >= 2 else None
-        raise MessageError(Reason.KIND, f"kind {got!r}, expected {kind}")
+        got = "none" if len(obj) < 2 else obj[1] if type(obj[1]) is int else _type_name(obj[1])
+        raise MessageError(Reason.KIND, f"kind {got}, expected {kind}")
     if len(obj) != _N_FIELDS:
         raise MessageError(Reason.LENGTH, f"{len(obj)} elements, expected {_N_FIELDS}")
-    _, _, seq, t_ns, echo_seq, echo_t_ns, echo_hold_ns, mode, flags, x, xdot, force = obj[:12]
-    energy_out, energy_in = obj[12], obj[13]
+    (_, _, stream_id, seq, t_ns, echo_seq, echo_t_ns, echo_hold_ns, mode, flags, x, xdot,
+     force, energy_out, energy_in) = obj
+    _check_int("stream_id", stream_id, 1, _UINT64_MAX)
     _check_int("seq", seq, 0, _UINT64_MAX)
     _check_int("t_ns", t_ns, 0, _INT64_MAX)
     _check_int("echo_seq", echo_seq, NO_ECHO, _UINT64_MAX)
@@ -277,7 +324,7 @@ def _check_wire(obj: object, kind: int, limits: Limits, dim: int | None) -> None
     if flags & ~_KNOWN_FLAG_BITS:
         raise MessageError(Reason.VALUE, f"unknown flag bits 0x{flags & ~_KNOWN_FLAG_BITS:x}")
     if type(x) is not tuple:
-        raise MessageError(Reason.TYPE, f"x must be an array, got {type(x).__name__}")
+        raise MessageError(Reason.TYPE, f"x must be an array, got {_type_name(x)}")
     n = len(x) if dim is None else dim
     _check_vector("x", x, limits.x_m, n, limits.max_dim)
     _check_vector("xdot", xdot, limits.xdot_m_s, n, limits.max_dim)
@@ -322,6 +369,7 @@ def encode(msg: StateMessage, *, limits: Limits = DEFAULT_LIMITS, dim: int | Non
         wire = (
             SCHEMA_VERSION,
             msg.KIND.value,
+            operator.index(msg.stream_id),
             operator.index(msg.seq),
             operator.index(msg.t_ns),
             operator.index(msg.echo_seq),
@@ -373,18 +421,26 @@ def decode(
     kind = _to_kind(expected_kind)
     if not isinstance(data, (bytes, bytearray, memoryview)):
         raise MessageError(Reason.TYPE, f"expected bytes, got {type(data).__name__}")
+    if isinstance(data, memoryview):
+        data = data.tobytes()
     if len(data) > MAX_MESSAGE_BYTES:
         raise MessageError(Reason.LENGTH, f"{len(data)} bytes, at most {MAX_MESSAGE_BYTES}")
     try:
         obj = _unpackb(data, **_UNPACK_OPTIONS)
     except msgpack.ExtraData:
         raise MessageError(Reason.TRAILING, "bytes after the message") from None
-    except Exception as exc:  # msgpack raises several types for bad input; all mean "bad bytes"
-        raise MessageError(_classify_unpack_failure(data), f"not MessagePack: {exc}") from None
-    _check_wire(obj, kind, limits, dim)
-    _, _, seq, t_ns, echo_seq, echo_t_ns, echo_hold_ns, mode, flags, x, xdot, force = obj[:12]
-    energy_out, energy_in = obj[12], obj[13]
+    except Exception:  # msgpack raises several types for bad input; all mean "bad bytes"
+        raise MessageError(_classify_unpack_failure(data), "not MessagePack") from None
+    try:
+        _check_wire(obj, kind, limits, dim)
+    except MessageError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - no input may raise anything but MessageError
+        raise MessageError(Reason.MALFORMED, f"unexpected {type(exc).__name__}") from None
+    (_, _, stream_id, seq, t_ns, echo_seq, echo_t_ns, echo_hold_ns, mode, flags, x, xdot,
+     force, energy_out, energy_in) = obj
     return _CLASS_BY_KIND[kind](
+        stream_id=stream_id,
         seq=seq,
         t_ns=t_ns,
         x=x,
@@ -419,12 +475,19 @@ def round_trip_time_ns(msg: StateMessage, t_receive_ns: int) -> int | None:
 
 @dataclass
 class ReceiveCounters:
-    """What a :class:`Receiver` saw; ``rejected`` counts every :class:`Reason` (zeros too)."""
+    """What a :class:`Receiver` saw; ``rejected`` counts every :class:`Reason` (zeros too).
 
-    decoded_ok: int = 0  # messages that passed decode
-    accepted: int = 0  # messages that passed decode and the sequence filter
-    lost: int = 0  # sequence numbers skipped between accepted messages (gaps)
-    restarts: int = 0  # sequence restarts accepted after peer_restarted()
+    Every payload handed to :meth:`Receiver.receive` is counted once in ``received`` and then
+    either in ``accepted`` or under exactly one reason of ``rejected``, so
+    ``received == accepted + rejected_total`` at all times.
+    """
+
+    received: int = 0  # payloads handed to the receiver
+    decoded_ok: int = 0  # payloads that passed decode
+    accepted: int = 0  # messages that passed decode, the stream and the sequence filter
+    lost: int = 0  # sequence numbers skipped between accepted messages (lost in transit)
+    restarts: int = 0  # times the sequence filter was re-based (see Receiver)
+    stream_changes: int = 0  # times the receiver coupled to a (new) stream
     rejected: dict[Reason, int] = field(default_factory=lambda: dict.fromkeys(Reason, 0))
 
     @property
@@ -435,27 +498,49 @@ class ReceiveCounters:
     def to_dict(self) -> dict[str, int | dict[str, int]]:
         """Plain dict (reason names as keys) for status messages and logs."""
         return {
+            "received": self.received,
             "decoded_ok": self.decoded_ok,
             "accepted": self.accepted,
             "lost": self.lost,
             "restarts": self.restarts,
+            "stream_changes": self.stream_changes,
+            "rejected_total": self.rejected_total,
             "rejected": {reason.value: count for reason, count in self.rejected.items()},
         }
 
 
 class Receiver:
-    """Receiving end of one peer's state stream: decode, sequence filter, newest message, echo.
+    """Receiving end of one peer's state stream: decode, one stream, sequence filter, echo.
 
-    Pure: no clock, no socket. Times are passed in (receiver's monotonic clock, ns). Not
-    thread-safe: use it from the control loop only.
+    Without I/O: times are passed in (receiver's monotonic clock, ns). :meth:`receive` may be
+    called from the transport's callback thread while the control loop reads :meth:`echo`,
+    :meth:`conflict` and the counters: a lock keeps them consistent.
 
-    A message is accepted only if its ``seq`` is above the newest accepted one; a lower seq is
-    :attr:`Reason.STALE` (out of order or an old message), an equal one :attr:`Reason.DUPLICATE`.
-    A restarted peer starts again from a low seq, which this rule would drop forever: the
-    transport calls :meth:`peer_restarted` when the peer's liveliness token appears again, and
-    the next decoded message is then accepted whatever its seq (counted in ``restarts`` when it
-    went backwards). :meth:`reset` forgets everything but the counters.
+    **One stream.** The receiver couples to one ``stream_id`` and accepts messages of that
+    stream only; a valid message of any other stream is :attr:`Reason.OTHER_STREAM` and raises
+    a *conflict* (:meth:`conflict`) for ``stream_window_ns``. It couples to a stream when that
+    stream is the only one heard within the window; it moves to a new stream only once its
+    stream has been silent for the window (a restarted peer draws a new id).
+
+    **Sequence filter.** Within the stream, a message is accepted only if its ``seq`` is above
+    the newest accepted one. An equal ``seq`` is :attr:`Reason.DUPLICATE`, a lower one
+    :attr:`Reason.STALE`, a jump of more than ``max_jump`` ahead :attr:`Reason.JUMP`. A
+    stale message a little behind (at most ``reorder_tolerance``) with an older send time is
+    plain reordering; every other rejection while the stream is live (a message accepted
+    within ``rebase_after_ns``) means a second publisher is using the same stream id, and
+    raises a conflict too. So that no publisher can lock the filter out (a forged ``seq`` near
+    2**64, say), the filter re-bases on the stream's next message once it has refused
+    ``REBASE_MIN_REFUSED`` of them in a row over at least ``rebase_after_ns`` (counted in
+    ``restarts``): the stream is still sending, and the forger stopped, or the sender jumped
+    ahead after an outage. A single replayed message is never taken for a re-base.
+
+    ``released`` counts accepted messages without both ``DEADMAN`` and ``ENGAGE_REQUEST``
+    (meaningful for master streams): the slave's supervisor uses it to see a release that the
+    newest-only mailbox may have overwritten.
     """
+
+    MAX_STREAMS = 16  # streams remembered within the window (more only prolong the conflict)
+    REBASE_MIN_REFUSED = 20  # refusals in a row, over rebase_after_ns, before re-basing
 
     def __init__(
         self,
@@ -463,14 +548,30 @@ class Receiver:
         *,
         limits: Limits = DEFAULT_LIMITS,
         dim: int | None = None,
+        stream_window_ns: int = 500_000_000,
+        rebase_after_ns: int = 50_000_000,
+        reorder_tolerance: int = 64,
+        max_jump: int = 2_000,
     ) -> None:
         self.kind = MessageKind(_to_kind(expected_kind))
         self.limits = limits
         self.dim = dim
+        self.stream_window_ns = stream_window_ns
+        self.rebase_after_ns = rebase_after_ns
+        self.reorder_tolerance = reorder_tolerance
+        self.max_jump = max_jump
         self.counters = ReceiveCounters()
+        self.released = 0
+        self._lock = threading.Lock()
+        self._stream: int | None = None
+        self._seen: dict[int, int] = {}  # stream id -> receive time of its newest valid message
         self._newest: StateMessage | None = None
         self._newest_t_receive_ns = 0
-        self._restart_pending = False
+        self._conflict_until_ns: int | None = None
+        self._conflict_reason = ""
+        self._conflicts = 0
+        self._refused_since_ns: int | None = None  # first refusal since the last acceptance
+        self._refused_run = 0  # refusals since the last acceptance
 
     @property
     def newest(self) -> StateMessage | None:
@@ -487,55 +588,139 @@ class Receiver:
         """Sequence number of the newest accepted message."""
         return None if self._newest is None else self._newest.seq
 
+    @property
+    def stream_id(self) -> int | None:
+        """The stream the receiver is coupled to, ``None`` before the first."""
+        return self._stream
+
+    @property
+    def conflicts(self) -> int:
+        """How many messages raised a conflict so far."""
+        return self._conflicts
+
     def receive(self, data: bytes, t_receive_ns: int) -> StateMessage | None:
-        """Decode ``data`` and :meth:`accept` it; the message if accepted, else ``None``."""
-        try:
-            msg = decode(data, self.kind, limits=self.limits, dim=self.dim)
-        except MessageError as exc:
-            self.counters.rejected[exc.reason] += 1
-            return None
-        self.counters.decoded_ok += 1
-        return msg if self.accept(msg, t_receive_ns) else None
+        """Decode ``data`` and :meth:`accept` it; the message if accepted, else ``None``.
+
+        Never raises: whatever ``data`` holds, it is counted and the receiver keeps working.
+        """
+        with self._lock:
+            self.counters.received += 1
+            try:
+                msg = decode(data, self.kind, limits=self.limits, dim=self.dim)
+            except MessageError as exc:
+                self.counters.rejected[exc.reason] += 1
+                return None
+            except Exception:  # noqa: BLE001 - decode raises only MessageError; belt and braces
+                self.counters.rejected[Reason.INTERNAL] += 1
+                return None
+            self.counters.decoded_ok += 1
+            return msg if self._accept(msg, t_receive_ns) else None
 
     def accept(self, msg: StateMessage, t_receive_ns: int) -> bool:
-        """Apply the sequence filter to a decoded message; ``True`` if it is the new newest."""
+        """Apply the stream and sequence filters to a decoded message; ``True`` if it is the
+        new newest. (:meth:`receive` does this after decoding; counted in ``received`` here
+        too.)"""
+        with self._lock:
+            self.counters.received += 1
+            self.counters.decoded_ok += 1
+            return self._accept(msg, t_receive_ns)
+
+    def _flag(self, t_ns: int, reason: str) -> None:
+        self._conflicts += 1
+        if self._conflict_until_ns is None or t_ns >= self._conflict_until_ns:
+            logger.warning("%s stream conflict: %s", self.kind.name.lower(), reason)
+        self._conflict_until_ns = t_ns + self.stream_window_ns
+        self._conflict_reason = reason
+
+    def _reject(self, reason: Reason) -> bool:
+        self.counters.rejected[reason] += 1
+        return False
+
+    def _accept(self, msg: StateMessage, t_ns: int) -> bool:
+        stream = msg.stream_id
+        seen = self._seen
+        if stream not in seen or len(seen) > 1:
+            window = self.stream_window_ns
+            for other in [k for k, t in seen.items() if t_ns - t > window]:
+                del seen[other]
+            if stream not in seen and len(seen) >= self.MAX_STREAMS:
+                oldest = min((k for k in seen if k != self._stream), key=seen.__getitem__)
+                del seen[oldest]
+        seen[stream] = t_ns
+        who = "masters" if self.kind is MessageKind.MASTER_STATE else "slaves"
+        if stream != self._stream:
+            if self._stream is not None and self._stream in seen:
+                self._flag(t_ns, f"two {who}: streams {self._stream:016x} and {stream:016x}")
+                return self._reject(Reason.OTHER_STREAM)
+            if len(seen) > 1:
+                self._flag(t_ns, f"{len(seen)} {who} streams and none coupled yet")
+                return self._reject(Reason.OTHER_STREAM)
+            if self._stream is not None:
+                logger.info("%s stream %016x silent; now %016x", self.kind.name.lower(),
+                            self._stream, stream)
+            self._stream = stream
+            self._newest = None
+            self.counters.stream_changes += 1
         newest = self._newest
         if newest is not None:
             gap = msg.seq - newest.seq
-            if self._restart_pending:
+            if gap <= 0 or gap > self.max_jump:
                 if gap <= 0:
-                    self.counters.restarts += 1
-                    logger.info("peer sequence restarted at %d (was %d)", msg.seq, newest.seq)
+                    reason = Reason.DUPLICATE if gap == 0 else Reason.STALE
+                    reordered = (gap < 0 and -gap <= self.reorder_tolerance
+                                 and msg.t_ns < newest.t_ns)
                 else:
-                    self.counters.lost += gap - 1
-            elif gap <= 0:
-                self.counters.rejected[Reason.DUPLICATE if gap == 0 else Reason.STALE] += 1
-                return False
+                    reason, reordered = Reason.JUMP, False
+                if not reordered and t_ns - self._newest_t_receive_ns <= self.rebase_after_ns:
+                    # the stream is live, so this one comes from another publisher
+                    self._flag(t_ns, f"two {who} on stream {stream:016x} "
+                               f"(seq {msg.seq} after {newest.seq})")
+                if self._refused_since_ns is None:
+                    self._refused_since_ns = t_ns
+                self._refused_run += 1
+                if (t_ns - self._refused_since_ns < self.rebase_after_ns
+                        or self._refused_run < self.REBASE_MIN_REFUSED):
+                    return self._reject(reason)
+                self.counters.restarts += 1
+                logger.info("%s stream %016x: sequence re-based at %d (was %d)",
+                            self.kind.name.lower(), stream, msg.seq, newest.seq)
             else:
                 self.counters.lost += gap - 1
-        self._restart_pending = False
         self._newest = msg
-        self._newest_t_receive_ns = t_receive_ns
+        self._newest_t_receive_ns = t_ns
+        self._refused_since_ns, self._refused_run = None, 0
         self.counters.accepted += 1
+        if msg.flags & LIVE_FLAGS != LIVE_FLAGS:
+            self.released += 1
         return True
+
+    def conflict(self, now_ns: int) -> str:
+        """Why the stream is in conflict at ``now_ns`` (a second publisher heard within the
+        window), or ``""``."""
+        until = self._conflict_until_ns
+        if until is None or now_ns >= until:
+            return ""
+        return self._conflict_reason
 
     def echo(self, now_ns: int) -> tuple[int, int, int]:
         """``(echo_seq, echo_t_ns, echo_hold_ns)`` for a message sent at ``now_ns``."""
-        newest = self._newest
+        with self._lock:
+            newest, t_rx = self._newest, self._newest_t_receive_ns
         if newest is None:
             return NO_ECHO, 0, 0
-        return newest.seq, newest.t_ns, max(0, now_ns - self._newest_t_receive_ns)
+        return newest.seq, newest.t_ns, max(0, now_ns - t_rx)
 
     def age_ns(self, now_ns: int) -> int | None:
         """Time since the newest accepted message arrived, ``None`` before the first one."""
         return None if self._newest is None else now_ns - self._newest_t_receive_ns
 
-    def peer_restarted(self) -> None:
-        """The peer (re)appeared: let the next message restart the sequence."""
-        self._restart_pending = True
-
     def reset(self) -> None:
-        """Forget the newest message and the sequence (counters are kept)."""
-        self._newest = None
-        self._newest_t_receive_ns = 0
-        self._restart_pending = False
+        """Forget the stream, the newest message and the sequence (counters are kept)."""
+        with self._lock:
+            self._stream = None
+            self._seen.clear()
+            self._newest = None
+            self._newest_t_receive_ns = 0
+            self._conflict_until_ns = None
+            self._conflict_reason = ""
+            self._refused_since_ns, self._refused_run = None, 0

@@ -1,10 +1,13 @@
 """What the master and slave nodes share: the peer's input stream and the node housekeeping.
 
-:class:`PeerInput` takes the newest peer sample from the Zenoh link once per cycle, validates
-it (``common.messages.Receiver``), restarts the sequence filter when the peer's liveliness
-token reappears, and measures the round-trip time from the echo fields (and, on one host, the
-one-way latency from the send timestamp). :class:`NodeBase` holds the loop statistics cache,
-the status cadence and the shutdown that turns the torque off.
+:class:`PeerInput` puts the node's ``common.messages.Receiver`` into the link's subscriber
+callback, so every peer sample is validated before the newest-only mailbox (a flood of invalid
+bytes cannot push out a valid message), and each cycle takes the newest accepted message. It
+measures the round-trip time from the echo fields (and, on one host, the one-way latency from
+the send timestamp), tells how old the newest message provably is by the node's own clock
+(:meth:`PeerInput.round_trip_age_ns`), and reports a second peer stream
+(:meth:`PeerInput.conflict`). :class:`NodeBase` holds the node's stream id, the loop statistics
+cache, the status cadence and the shutdown that turns the torque off.
 """
 
 from __future__ import annotations
@@ -15,9 +18,9 @@ import numpy as np
 
 from common.config import NodeConfig
 from common.hal import Hal, LifecycleState
-from common.messages import Receiver, StateMessage, round_trip_time_ns
+from common.messages import NO_ECHO, Receiver, StateMessage, new_stream_id, round_trip_time_ns
 from common.teleop import CouplingGains
-from common.transport import Link, PeerEventKind
+from common.transport import Link
 
 logger = logging.getLogger(__name__)
 
@@ -27,30 +30,34 @@ __all__ = ["PeerInput", "NodeBase"]
 class PeerInput:
     """The peer's state stream as the loop sees it (module docstring)."""
 
-    def __init__(self, link: Link, kind: type[StateMessage], dim: int, history: int = 4096):
+    def __init__(self, link: Link, kind: type[StateMessage], dim: int, history: int = 4096,
+                 stream_window_ms: float = 500.0):
         self.link = link
-        self.receiver = Receiver(kind, dim=dim)
+        self.receiver = Receiver(kind, dim=dim, stream_window_ns=round(stream_window_ms * 1e6))
+        link.set_state_filter(self.receiver.receive)
+        self.newest: StateMessage | None = None  # newest message the loop took
+        self.newest_t_receive_ns: int | None = None  # when it arrived (our clock, ns)
         self._rtt_ns = np.zeros(history, dtype=np.int64)
         self.rtt_count = 0
+        self.taken = 0
 
     def poll(self) -> tuple[int, int]:
-        """Take the newest sample, if any. Returns (one-way ns, RTT ns), -1 where unknown.
+        """Take the newest accepted message, if any. Returns (one-way ns, RTT ns), -1 where
+        unknown.
 
         The one-way figure compares the peer's send clock with ours: meaningful only when both
         run on one host (one monotonic clock).
         """
-        event = self.link.poll_peer_event()
-        while event is not None:
-            if event.kind is PeerEventKind.APPEARED:
-                self.receiver.peer_restarted()
-            event = self.link.poll_peer_event()
+        while self.link.poll_peer_event() is not None:
+            pass  # liveliness is for status and logs; streams are told apart by their ids
         item = self.link.poll()
         if item is None:
             return -1, -1
-        data, t_rx = item
-        msg = self.receiver.receive(data, t_rx)
-        if msg is None:
+        msg, t_rx = item
+        if not isinstance(msg, StateMessage):  # stored before the filter was set
             return -1, -1
+        self.newest, self.newest_t_receive_ns = msg, t_rx
+        self.taken += 1
         rtt = round_trip_time_ns(msg, t_rx)
         if rtt is None or rtt < 0:
             return t_rx - msg.t_ns, -1
@@ -58,9 +65,30 @@ class PeerInput:
         self.rtt_count += 1
         return t_rx - msg.t_ns, rtt
 
-    @property
-    def newest(self) -> StateMessage | None:
-        return self.receiver.newest
+    def age_ns(self, now_ns: int) -> int | None:
+        """Time since the newest taken message arrived, ``None`` before the first one."""
+        t_rx = self.newest_t_receive_ns
+        return None if t_rx is None else now_ns - t_rx
+
+    def round_trip_age_ns(self, now_ns: int) -> int | None:
+        """``now - echo_t_ns`` of the newest message: its echo names one of our own messages,
+        so the peer sent it after that time of our clock. An upper bound of its age that no
+        queueing can fake; ``None`` without an echo or with an echo from our future."""
+        msg = self.newest
+        if msg is None or msg.echo_seq == NO_ECHO or msg.echo_t_ns > now_ns:
+            return None
+        return now_ns - msg.echo_t_ns
+
+    def echo(self, now_ns: int) -> tuple[int, int, int]:
+        """``(echo_seq, echo_t_ns, echo_hold_ns)`` of the newest taken message."""
+        msg, t_rx = self.newest, self.newest_t_receive_ns
+        if msg is None:
+            return NO_ECHO, 0, 0
+        return msg.seq, msg.t_ns, max(0, now_ns - t_rx)
+
+    def conflict(self, now_ns: int) -> str:
+        """Why a second peer stream is heard, or ``""``."""
+        return self.receiver.conflict(now_ns)
 
     def rtt_percentiles(self) -> dict:
         n = min(self.rtt_count, self._rtt_ns.size)
@@ -71,14 +99,19 @@ class PeerInput:
                 "p99_us": float(np.percentile(window, 99)), "max_us": float(window.max())}
 
     def counters(self) -> dict:
-        """Receive counters, with the gaps split into superseded and lost in transit."""
+        """Receive counters. They add up: ``received == accepted + rejected_total``, and the
+        accepted ones were either taken by the loop or ``superseded`` in the mailbox by a newer
+        accepted one; ``lost`` are sequence numbers that never arrived (lost in transit)."""
         c = self.receiver.counters
-        overwritten = self.link.states_overwritten
         return c.to_dict() | {
-            # replaced in the mailbox by a newer sample before the loop polled: a gap in the
-            # sequence that is not a loss in transit
-            "superseded": overwritten,
-            "lost_in_transit": max(0, c.lost - overwritten),
+            "samples": self.link.state_samples,
+            "taken": self.taken,
+            "superseded": self.link.states_overwritten,
+            "lost_in_transit": c.lost,  # accepted messages are never lost in the mailbox
+            "handler_errors": self.link.state_filter_errors,
+            "stream_id": None if self.receiver.stream_id is None
+            else f"{self.receiver.stream_id:016x}",
+            "conflicts": self.receiver.conflicts,
         }
 
 
@@ -94,6 +127,7 @@ class NodeBase:
         self.dt = c.period
         self.gains = CouplingGains(kp=c.kp, kd=c.kd, force_feedback=c.force_feedback,
                                    force_feedforward=c.force_feedforward)
+        self.stream_id = new_stream_id()  # this process's stream (docs/wire-format.md)
         self.loop = None  # the RateLoop running this node, for its statistics
         self._stats_cycle = -1000
         self._stats_cache: dict = {}

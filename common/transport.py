@@ -11,8 +11,11 @@
   the control loop polls, and watches the peer's liveliness token.
 
 Payloads are opaque bytes here (``common.messages`` encodes them). The subscriber callbacks run
-on Zenoh's threads and do nothing but store the bytes and their receive time
-(``time.monotonic_ns()``), so the control loop never waits on the network.
+on Zenoh's threads and never block on the control loop. With a state filter
+(:meth:`Link.set_state_filter`, the node's ``common.messages.Receiver``), each peer state is
+validated *in the callback, before the mailbox*: only what the filter accepts is stored, so a
+flood of invalid samples can never displace a valid one. Nothing a sample holds can raise out
+of a callback.
 """
 
 from __future__ import annotations
@@ -345,24 +348,28 @@ class PeerEvent:
 
 
 class _Mailbox:
-    """Single slot holding the newest payload and its receive time; each is taken at most once."""
+    """Single slot holding the newest item and its receive time; each is taken at most once."""
 
     __slots__ = ("_lock", "_item", "received", "overwritten")
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
-        self._item: tuple[bytes, int] | None = None
-        self.received = 0  # payloads stored
-        self.overwritten = 0  # payloads replaced before anyone took them
+        self._item: tuple[object, int] | None = None
+        self.received = 0  # items stored
+        self.overwritten = 0  # items replaced before anyone took them
 
-    def put(self, data: bytes, t_receive_ns: int) -> None:
+    def put(self, item: object, t_receive_ns: int) -> None:
         with self._lock:
             if self._item is not None:
                 self.overwritten += 1
-            self._item = (data, t_receive_ns)
+            self._item = (item, t_receive_ns)
             self.received += 1
 
-    def take(self) -> tuple[bytes, int] | None:
+    def clear(self) -> None:
+        with self._lock:
+            self._item = None
+
+    def take(self) -> tuple[object, int] | None:
         with self._lock:
             item = self._item
             self._item = None
@@ -382,9 +389,8 @@ class Link:
       so a peer already present is seen) that records appearances and disappearances
       (:attr:`peer_alive`, :meth:`poll_peer_event`).
 
-    On :attr:`PeerEventKind.APPEARED` the control loop should call
-    ``Receiver.peer_restarted()`` (``common.messages``), so that a restarted peer's sequence
-    numbers are accepted again.
+    The liveliness events are for status and logs: a restarted peer is recognised by its new
+    stream id (``common.messages``), not by its token, which any session may declare.
 
     Use as a context manager, or call :meth:`close`.
 
@@ -409,6 +415,9 @@ class Link:
         self._closed = False
         self._state_mailbox = _Mailbox()
         self._status_mailbox = _Mailbox()
+        self._state_filter: Callable[[bytes, int], object | None] | None = None
+        self._state_samples = 0  # peer state samples delivered by Zenoh (any kind, any bytes)
+        self._state_filter_errors = 0
         self._peer_lock = threading.Lock()
         self._peer_alive = False
         self._peer_appearances = 0
@@ -471,13 +480,30 @@ class Link:
 
     def _on_peer_state(self, sample: zenoh.Sample) -> None:
         t_receive_ns = self._clock()
-        if sample.kind == zenoh.SampleKind.PUT:
-            self._state_mailbox.put(sample.payload.to_bytes(), t_receive_ns)
+        self._state_samples += 1
+        try:
+            if sample.kind != zenoh.SampleKind.PUT:
+                return
+            data = sample.payload.to_bytes()
+            state_filter = self._state_filter
+            if state_filter is None:
+                self._state_mailbox.put(data, t_receive_ns)
+                return
+            item = state_filter(data, t_receive_ns)
+            if item is not None:
+                self._state_mailbox.put(item, t_receive_ns)
+        except Exception:  # noqa: BLE001 - nothing a sample holds may escape into Zenoh
+            self._state_filter_errors += 1
+            if self._state_filter_errors == 1:
+                logger.exception("peer state sample could not be handled (counted, dropped)")
 
     def _on_peer_status(self, sample: zenoh.Sample) -> None:
         t_receive_ns = self._clock()
-        if sample.kind == zenoh.SampleKind.PUT:
-            self._status_mailbox.put(sample.payload.to_bytes(), t_receive_ns)
+        try:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._status_mailbox.put(sample.payload.to_bytes(), t_receive_ns)
+        except Exception:  # noqa: BLE001 - as above
+            logger.debug("peer status sample dropped", exc_info=True)
 
     def _on_peer_liveliness(self, sample: zenoh.Sample) -> None:
         t_ns = self._clock()
@@ -495,6 +521,17 @@ class Link:
 
     # Control-loop side.
 
+    def set_state_filter(self, state_filter: Callable[[bytes, int], object | None]) -> None:
+        """Validate peer states in the subscriber callback from now on.
+
+        ``state_filter(data, t_receive_ns)`` returns the item to keep (e.g. the decoded
+        message) or ``None`` to drop the sample; it runs on Zenoh's thread and must be
+        thread-safe (``common.messages.Receiver.receive`` is). Anything stored before is
+        dropped.
+        """
+        self._state_filter = state_filter
+        self._state_mailbox.clear()
+
     def publish_state(self, data: bytes) -> None:
         """Publish one encoded state message (the hot path: a single ``put``)."""
         self._state_publisher.put(data)
@@ -503,8 +540,9 @@ class Link:
         """Publish a status report on this side's status key."""
         self._status_publisher.put(data)
 
-    def poll(self) -> tuple[bytes, int] | None:
-        """The newest peer state not yet polled and its receive time (ns), else ``None``."""
+    def poll(self) -> tuple[object, int] | None:
+        """The newest peer state not yet polled and its receive time (ns), else ``None``:
+        raw bytes, or what the state filter returned for it."""
         return self._state_mailbox.take()
 
     def poll_peer_status(self) -> tuple[bytes, int] | None:
@@ -533,23 +571,25 @@ class Link:
         return self._peer_disappearances
 
     @property
+    def state_samples(self) -> int:
+        """Peer state samples Zenoh delivered, valid or not."""
+        return self._state_samples
+
+    @property
     def states_received(self) -> int:
-        """Peer state samples received (polled or not)."""
+        """Peer states stored in the mailbox (all samples without a filter; the accepted ones
+        with a filter), polled or not."""
         return self._state_mailbox.received
 
     @property
     def states_overwritten(self) -> int:
-        """Peer state samples replaced by a newer one before they were polled."""
+        """Stored peer states replaced by a newer one before they were polled (superseded)."""
         return self._state_mailbox.overwritten
 
-    def wait_for_peer(self, timeout_s: float, poll_s: float = 0.01) -> bool:
-        """Block until the peer is alive or ``timeout_s`` passes (for start-up, not the loop)."""
-        deadline = time.monotonic() + timeout_s
-        while not self._peer_alive:
-            if time.monotonic() >= deadline:
-                return False
-            time.sleep(poll_s)
-        return True
+    @property
+    def state_filter_errors(self) -> int:
+        """Samples whose handling raised (dropped; should stay 0)."""
+        return self._state_filter_errors
 
     @property
     def closed(self) -> bool:

@@ -1,8 +1,18 @@
 """The master node: one 1 kHz cycle of device read, master half of the law, force out, publish.
 
-The master couples only while the slave reports ``ENGAGED`` in fresh messages: the slave
-decides engagement (it owns the robot) and reports its pose in the master's frame, so the
-master half engages with zero origins. Its coupling force ramps from 0 over ``engage_ramp_s``
+The master's HAL says whether a person holds the dead-man switch (``HalReading.deadman``); the
+master sends ``DEADMAN`` exactly then, and ``ENGAGE_REQUEST`` while the switch is held and its
+HAL is healthy. A master HAL whose switch is "always held" (an explicit, logged opt-in of the
+hardware file, ``deadman_always_held``) has no person to release and press it again, so the
+master itself clears the request for ``REREQUEST_GAP_S`` whenever the slave has stayed out of
+``ENGAGED`` for ``REREQUEST_AFTER_S`` while asked.
+
+The master couples only while its own dead-man is held and the slave reports ``ENGAGED`` in
+fresh messages of one slave stream: fresh means arrived within ``hold_after_ms`` *and* echoing
+a master message sent within ``max_round_trip_ms`` of the master's own clock, so a burst of
+slave messages queued during an outage never couples it. The slave decides engagement (it owns
+the robot) and reports its pose in the master's frame, so the master half engages with zero
+origins. Its coupling force ramps from 0 over ``engage_ramp_s``
 like the slave's. Its lighter supervisor watches the slave's messages: after ``hold_after_ms``
 without a valid one the force on the operator's hand is zero (HOLD), after
 ``torque_off_after_ms`` the device is disabled (IDLE). It accounts the energy through the
@@ -22,6 +32,7 @@ from common.config import NodeConfig
 from common.energy import PortEnergy
 from common.hal import Hal, HalError, LifecycleState
 from common.messages import (
+    LIVE_FLAGS,
     Flags,
     MasterState,
     MessageError,
@@ -42,15 +53,27 @@ __all__ = ["MasterNode"]
 class MasterNode(NodeBase):
     """The master side of one teleoperation link (module docstring)."""
 
+    REREQUEST_AFTER_S = 1.0  # always-held dead-man: re-request after this long unanswered (s)
+    REREQUEST_GAP_S = 0.02  # ... by clearing ENGAGE_REQUEST for this long (s)
+
     def __init__(self, config: NodeConfig, hal: Hal, link: Link, record_capacity: int = 0,
                  clock=time.monotonic_ns):
         super().__init__(config, hal, link, clock)
         self.m = hal.n
         self.half, _ = make_law(config.law, self.gains)
-        self.peer = PeerInput(link, SlaveState, self.m)
         s = config.supervisor
+        self.peer = PeerInput(link, SlaveState, self.m, stream_window_ms=s.stream_window_ms)
         self._hold_ns = round(s.hold_after_ms * 1e6)
         self._off_ns = round(s.torque_off_after_ms * 1e6)
+        self._round_trip_ns = round(s.max_round_trip_ms * 1e6)
+        self.always_held = bool(getattr(hal, "deadman_always_held", False))
+        if self.always_held:
+            logger.warning("dead-man switch ALWAYS HELD (opt-in of the master HAL): nothing "
+                           "tells whether a person holds the device")
+        self.deadman = False
+        self._requested_since_ns: int | None = None
+        self._rerequest_until_ns = 0
+        self.decouple_reason = ""
         self.mode = Mode.IDLE
         self.engaged_at_ns: int | None = None
         self.operator_port = PortEnergy()
@@ -77,14 +100,34 @@ class MasterNode(NodeBase):
         hal = self.hal
         r = hal.read(t_start)
         x_m, xd_m = r.q, r.v
-        oneway, rtt = self.peer.poll()  # the mailbox keeps only the newest sample
-        slave = self.peer.newest
-        age = self.peer.receiver.age_ns(t_start)
+        deadman = bool(r.deadman) and hal.state is not LifecycleState.FAULT
+        if deadman != self.deadman:
+            logger.info("dead-man %s", "held" if deadman else "released")
+            self.deadman = deadman
+        peer = self.peer
+        oneway, rtt = peer.poll()  # the mailbox keeps only the newest accepted message
+        slave = peer.newest
+        age = peer.age_ns(t_start)
         age = math.inf if age is None else age
-        fresh = age <= self._hold_ns
-        if fresh and hasattr(hal, "observe_remote"):
-            hal.observe_remote(np.array(slave.force))
+        round_trip = peer.round_trip_age_ns(t_start)
+        conflict = peer.conflict(t_start)
+        fresh = (age <= self._hold_ns and round_trip is not None
+                 and round_trip <= self._round_trip_ns and not conflict)
         slave_engaged = fresh and slave.mode is Mode.ENGAGED
+        if hasattr(hal, "observe_remote"):  # what the (simulated) operator sees
+            hal.observe_remote(np.array(slave.force) if fresh else None, present=fresh,
+                               coupled=self.mode is Mode.ENGAGED)
+        if not deadman:
+            why = "dead-man released"
+        elif conflict:
+            why = conflict
+        elif not fresh:
+            why = "slave silent or stale"
+        elif not slave_engaged:
+            why = "slave not engaged"
+        else:
+            why = ""
+        slave_engaged = slave_engaged and deadman
         if slave_engaged and self.mode is not Mode.ENGAGED:
             self.half.engage(np.zeros(self.m), np.zeros(self.m))
             self.engaged_at_ns = t_start
@@ -96,30 +139,31 @@ class MasterNode(NodeBase):
             self.mode = Mode.IDLE
         elif self.mode is Mode.ENGAGED:
             self.mode = Mode.HOLD
-            logger.warning("decoupled: slave %s", "silent" if not fresh else "not engaged")
+            logger.warning("decoupled: %s", why)
+        self.decouple_reason = why
         F_cm = np.zeros(self.m)
         if self.mode is Mode.ENGAGED:
             ramp_s = self.config.supervisor.engage_ramp_s
             ramp = 1.0 if ramp_s <= 0 else min(1.0, (t_start - self.engaged_at_ns) / (ramp_s * 1e9))
-            peer = PeerSignals(np.array(slave.x), np.array(slave.xdot), np.array(slave.force))
-            F_cm = ramp * self.half.step(x_m, xd_m, peer)
-        self.operator_port.add(float(-F_cm @ xd_m), self.dt)
+            signals = PeerSignals(np.array(slave.x), np.array(slave.xdot),
+                                  np.array(slave.force))
+            F_cm = ramp * self.half.step(x_m, xd_m, signals)
         try:
             if hal.state is LifecycleState.ACTIVE:
-                F_cm = hal.write(t_start, F_cm)
+                F_cm = hal.write(t_start, F_cm)  # what the device applies (clipped)
+            else:
+                F_cm = np.zeros(self.m)
         except (HalError, ValueError) as exc:
             hal.fault(f"write failed: {exc}")
+            F_cm = np.zeros(self.m)
+        self.operator_port.add(float(-F_cm @ xd_m), self.dt)
         now = self.clock()
-        echo_seq, echo_t, echo_hold = self.peer.receiver.echo(now)
-        flags = Flags.DEADMAN | Flags.ENGAGE_REQUEST
-        if hal.state is LifecycleState.ACTIVE:
-            flags |= Flags.TORQUE_ON
-        if hal.state is LifecycleState.FAULT:
-            flags = Flags.FAULT
+        echo_seq, echo_t, echo_hold = peer.echo(now)
+        flags = self._flags(t_start, deadman, fresh and slave.mode is Mode.ENGAGED)
         out = MasterState(
-            seq=self.seq, t_ns=now, x=tuple(x_m.tolist()), xdot=tuple(xd_m.tolist()),
-            force=tuple(F_cm.tolist()), mode=self.mode, flags=flags, echo_seq=echo_seq,
-            echo_t_ns=echo_t, echo_hold_ns=echo_hold,
+            stream_id=self.stream_id, seq=self.seq, t_ns=now, x=tuple(x_m.tolist()),
+            xdot=tuple(xd_m.tolist()), force=tuple(F_cm.tolist()), mode=self.mode, flags=flags,
+            echo_seq=echo_seq, echo_t_ns=echo_t, echo_hold_ns=echo_hold,
             energy_out_J=self.operator_port.out, energy_in_J=self.operator_port.into,
         )
         try:
@@ -142,12 +186,34 @@ class MasterNode(NodeBase):
                 operator_J=self.operator_port.net,
             )
 
+    def _flags(self, t_ns: int, deadman: bool, slave_engaged: bool) -> Flags:
+        """DEADMAN and ENGAGE_REQUEST from the switch; TORQUE_ON and FAULT from the HAL."""
+        hal = self.hal
+        if hal.state is LifecycleState.FAULT:
+            return Flags.FAULT
+        flags = Flags.DEADMAN | Flags.ENGAGE_REQUEST if deadman else Flags.NONE
+        if deadman and self.always_held:
+            # no person can release and press again: re-request after a while unanswered
+            if slave_engaged or self._requested_since_ns is None:
+                self._requested_since_ns = t_ns
+            elif t_ns - self._requested_since_ns > self.REREQUEST_AFTER_S * 1e9:
+                self._rerequest_until_ns = t_ns + round(self.REREQUEST_GAP_S * 1e9)
+                self._requested_since_ns = self._rerequest_until_ns
+            if t_ns < self._rerequest_until_ns:
+                flags &= ~LIVE_FLAGS
+                flags |= Flags.DEADMAN
+        if hal.state is LifecycleState.ACTIVE:
+            flags |= Flags.TORQUE_ON
+        return flags
+
     def status(self) -> dict:
         return {
             "side": "master",
             "robot": self.config.robot,
             "cycles": self.cycles,
             "mode": self.mode.name.lower(),
+            "deadman": self.deadman,
+            "decouple_reason": self.decouple_reason,
             "engagements": self.engagements,
             "hal": {"state": self.hal.state.value, "fault": self.hal.fault_reason,
                     **self.hal.status_counters()},

@@ -185,13 +185,24 @@ class OperatorConfig:
     reaction_time: float = 0.15  # delay between contact and the switch to force holding (s)
     target_force: float = 4.0  # force pushed into the environment, along -x (N)
     force_gain: float = 0.03  # set-point speed per newton of force error (m/s/N)
+    # The dead-man switch (the simulated master HAL; the lockstep runner has none): the operator
+    # presses it deadman_press_delay after seeing the slave present, moves only while coupled,
+    # and releases it for release_time, then presses again, when not coupled repress_after
+    # after pressing (or at each time of deadman_releases).
+    deadman_press_delay: float = 0.2  # from seeing the slave present to pressing (s)
+    repress_after: float = 1.0  # pressed but not coupled this long: release and press (s)
+    release_time: float = 0.1  # how long each release lasts (s)
+    deadman_releases: tuple[float, ...] = ()  # scripted releases, device time (s)
 
     def validate(self, key: str = "operator") -> None:
         for name in ("hand_mass", "stiffness", "damping", "approach_speed", "target_force",
-                     "force_gain"):
+                     "force_gain", "repress_after", "release_time"):
             check(getattr(self, name) > 0, f"{key}.{name}", "must be > 0")
         check(self.ramp_time >= 0 and self.reaction_time >= 0, key,
                "ramp_time and reaction_time must be >= 0")
+        check(self.deadman_press_delay >= 0, f"{key}.deadman_press_delay", "must be >= 0")
+        check(all(t >= 0 for t in self.deadman_releases), f"{key}.deadman_releases",
+              "times must be >= 0")
 
 
 @dataclass(frozen=True)

@@ -116,8 +116,15 @@ class SimMasterHal(Hal):
 
     The axes are the task axes: ``read`` gives the handle position and velocity, ``write``
     takes the force on the handle (``F_cm``). The simulated operator sees the remote site
-    through :meth:`observe_remote` (what a real operator gets from a camera): it switches from
-    driving to holding force when the slave reports contact.
+    through :meth:`observe_remote` (what a real operator gets from a camera and the master's
+    "coupled" light): it switches from driving to holding force when the slave reports contact.
+
+    The operator holds the dead-man switch as a person would (``HalReading.deadman``; the
+    ``[sim.operator]`` keys ``deadman_press_delay``, ``repress_after``, ``release_time`` and
+    ``deadman_releases``): pressed ``deadman_press_delay`` after the slave is seen present,
+    released for ``release_time`` and pressed again when the coupling has not come
+    ``repress_after`` after pressing (or lapsed), and at each scripted release time. The
+    operator moves the handle only while coupled, so it is at rest when an engagement starts.
     """
 
     CONTACT_SEEN_N = 0.5  # reported contact force the operator notices (N)
@@ -129,6 +136,13 @@ class SimMasterHal(Hal):
         self.device: MasterDevice | None = None
         self._advanced = False
         self._contact_seen = False
+        self._t = 0.0  # device time (s), one period per cycle
+        self._present_since: float | None = None
+        self._coupled = False
+        self._waiting_since = 0.0  # pressed (or decoupled) and not coupled since (s)
+        self._pressed = False
+        self._released_until = 0.0
+        self._scripted = sorted(self.scenario.operator.deadman_releases)
 
     def _on_configure(self) -> None:
         x0 = np.zeros(self.n)
@@ -141,21 +155,52 @@ class SimMasterHal(Hal):
     def _on_cleanup(self) -> None:
         self.device = None
 
-    def observe_remote(self, force_e: np.ndarray | None) -> None:
-        """What the operator sees of the slave: its reported environment force (N)."""
+    def observe_remote(self, force_e: np.ndarray | None, present: bool = True,
+                       coupled: bool = True) -> None:
+        """What the operator sees of the slave: its reported environment force (N), whether
+        it is there at all, and whether the master is coupled to it."""
         if force_e is not None and float(np.linalg.norm(force_e)) > self.CONTACT_SEEN_N:
             self._contact_seen = True
+        if not present:
+            self._present_since = None
+        elif self._present_since is None:
+            self._present_since = self._t
+        if coupled != self._coupled:
+            self._waiting_since = self._t
+        self._coupled = coupled
+
+    def _deadman(self) -> bool:
+        """The operator's thumb on the switch at this cycle (class docstring)."""
+        c, t = self.scenario.operator, self._t
+        if self._pressed:
+            scripted = bool(self._scripted) and t >= self._scripted[0]
+            stuck = not self._coupled and t - self._waiting_since >= c.repress_after
+            if scripted or stuck:
+                while self._scripted and t >= self._scripted[0]:
+                    self._scripted.pop(0)
+                self._pressed = False
+                self._released_until = t + c.release_time
+        elif (self._present_since is not None and t >= self._released_until
+              and t - self._present_since >= c.deadman_press_delay):
+            self._pressed = True
+            self._waiting_since = t
+        return self._pressed
 
     def _read(self, t_ns: int) -> HalReading:
         if not self._advanced:
-            self.device.step(np.zeros(self.n), self._contact_seen)
+            self._step(np.zeros(self.n))
         self._advanced = False
         x, xd = self.device.read()
         return HalReading(t_ns=t_ns, t_sample_ns=t_ns, q=x, v=xd, wrench_sensor=np.zeros(6),
-                          state=self.state, fault_reason=self.fault_reason)
+                          state=self.state, fault_reason=self.fault_reason,
+                          deadman=self._deadman())
+
+    def _step(self, force: np.ndarray) -> None:
+        self.device.step(force, self._contact_seen, intent=self._coupled)
+        self._t += self.period
 
     def _write(self, t_ns: int, tau: np.ndarray) -> None:
-        self.device.step(tau, self._contact_seen)
+        self._step(tau)
         self._advanced = True
 
     @property

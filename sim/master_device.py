@@ -12,6 +12,10 @@ The operator moves the set point ``x_ref`` along -x at a set speed until the sla
 environment (seen, as through a camera, ``reaction_time`` after contact); from then on the
 operator holds the force on the handle at ``target_force`` along -x by moving the set point at
 ``force_gain * (target_force - push)``. Lateral axes are held at their start.
+
+With ``intent=False`` (:meth:`MasterDevice.step`; the simulated master HAL passes it while not
+coupled) the operator's intent pauses: the set point stays where it is and the hand comes to
+rest, as a person waits for the coupling before moving.
 """
 
 from __future__ import annotations
@@ -65,6 +69,7 @@ class MasterDevice:
         self.xd = np.zeros_like(self.x)
         self.F_h = np.zeros_like(self.x)
         self.t = 0.0
+        self.t_intent = 0.0  # the operator's own time: runs only while the intent runs
         self._res = config.encoder_resolution
         self._x_meas_prev = self._quantize(self.x)
         self._v_filter = FirstOrderLowPass(config.velocity_filter_hz, period,
@@ -82,8 +87,9 @@ class MasterDevice:
         self._x_meas_prev = x_meas
         return x_meas, v
 
-    def step(self, F_cm: np.ndarray, slave_in_contact: bool) -> None:
-        """Hold the control force ``F_cm`` (N) on the device for one control period."""
+    def step(self, F_cm: np.ndarray, slave_in_contact: bool, intent: bool = True) -> None:
+        """Hold the control force ``F_cm`` (N) on the device for one control period;
+        ``intent=False`` pauses the operator's intent (module docstring)."""
         c = self.config
         op = self.operator
         oc = op.config
@@ -93,9 +99,13 @@ class MasterDevice:
         # Plain floats per axis: for a 1-3 axis point mass they are much cheaper than numpy.
         x, xd, F_h = self.x.tolist(), self.xd.tolist(), self.F_h.tolist()
         force = F_cm.tolist()
+        if not intent:
+            op.xd_ref = [0.0] * len(op.x_ref)
         x_ref, xd_ref = op.x_ref, op.xd_ref
         for _ in range(self.substeps):
-            op.update_intent(self.t, dt, slave_in_contact, -F_h[0])
+            if intent:
+                op.update_intent(self.t_intent, dt, slave_in_contact, -F_h[0])
+                self.t_intent += dt
             for i in range(len(x)):
                 F_arm = oc.stiffness * (x_ref[i] - x[i]) + oc.damping * (xd_ref[i] - xd[i])
                 drive = F_arm + force[i] - c.damping * xd[i]

@@ -4,8 +4,10 @@ Each cycle, on its absolute deadline:
 
 1. ``hal.read``: joint positions and velocities, the F/T wrench (tared before engaging);
 2. forward kinematics: the tool's task-space position and velocity, ``F_e`` in the task frame;
-3. the newest master message, decoded and validated (bad ones are counted and dropped);
-4. the supervisor: watchdogs and the state machine (``slave.supervisor``);
+3. the newest master message of the one master stream the slave is coupled to (validated in
+   the transport's callback; bad ones and other streams' are counted and dropped);
+4. the supervisor: dead-man, freshness by the slave's own clock, a second master, watchdogs
+   and the state machine (``slave.supervisor``);
 5. ENGAGED: ``F_cs`` from the slave half of the law, the passivity controller, then MBFC (or
    ``tau = J^T F_cs``); HOLD: joint damping only; IDLE and FAULT: torque off;
 6. ``hal.write``, then the :class:`~common.messages.SlaveState` message, and the status message
@@ -35,6 +37,7 @@ from common.config import NodeConfig
 from common.hal import Hal, HalError, LifecycleState
 from common.mbfc import ModelBasedForceController
 from common.messages import (
+    LIVE_FLAGS,
     Flags,
     MasterState,
     MessageError,
@@ -46,7 +49,7 @@ from common.node import NodeBase, PeerInput
 from common.recording import Recorder
 from common.teleop import PeerSignals, make_law
 from common.transport import Link
-from slave.supervisor import SlaveSupervisor, SupervisorState
+from slave.supervisor import MasterView, SlaveSupervisor, SupervisorState
 
 logger = logging.getLogger(__name__)
 
@@ -86,7 +89,8 @@ class SlaveNode(NodeBase):
             self.mbfc = ModelBasedForceController(self.model.clone(), epsilon=c.epsilon,
                                                   kv=c.kv, torque_limit=hal.torque_limit)
         self.supervisor = SlaveSupervisor(config.supervisor, self.dt)
-        self.peer = PeerInput(link, MasterState, self.m)
+        self.peer = PeerInput(link, MasterState, self.m,
+                              stream_window_ms=config.supervisor.stream_window_ms)
         self.seq = 0
         self.tare = np.zeros(3)
         self.offset = np.zeros(self.m)  # x_m0 - x_s0: the slave pose in the master's frame
@@ -142,11 +146,22 @@ class SlaveNode(NodeBase):
         x_s, xd_s, F_e = pos[axes], xd[axes], F_e_world[axes]
         J_task = J[axes]
 
-        oneway, rtt = self.peer.poll()  # the mailbox keeps only the newest sample
-        master = self.peer.newest
-        wants = master is not None and bool(master.flags & Flags.ENGAGE_REQUEST)
+        peer = self.peer
+        oneway, rtt = peer.poll()  # the mailbox keeps only the newest accepted message
+        master = peer.newest
+        if master is None:
+            view = MasterView(conflict=peer.conflict(t_start))
+        else:
+            xdot = master.xdot
+            view = MasterView(
+                age_ns=t_start - peer.newest_t_receive_ns,
+                round_trip_age_ns=peer.round_trip_age_ns(t_start),
+                live_flags=master.flags & LIVE_FLAGS == LIVE_FLAGS,
+                speed=float(np.sqrt(np.dot(xdot, xdot))),
+                releases=peer.receiver.released, stream_id=peer.receiver.stream_id,
+                conflict=peer.conflict(t_start))
         before = sup.state
-        state = sup.update(t_start, self.peer.receiver.newest_t_receive_ns, wants,
+        state = sup.update(t_start, view,
                            hal_fault=hal.fault_reason if hal.state is LifecycleState.FAULT
                            else "", lateness_ns=lateness)
 
@@ -163,8 +178,9 @@ class SlaveNode(NodeBase):
         t_law = t_mbfc = self.clock()
         if state is SupervisorState.ENGAGED:
             ramp = sup.ramp(t_start)
-            peer = PeerSignals(np.array(master.x), np.array(master.xdot), np.array(master.force))
-            F_cs = ramp * self.half.step(x_s, xd_s, peer)
+            signals = PeerSignals(np.array(master.x), np.array(master.xdot),
+                                  np.array(master.force))
+            F_cs = ramp * self.half.step(x_s, xd_s, signals)
             F_d = sup.slave_port_power(F_cs, xd_s, F_e, xd_s)
             tau_d = J_task.T @ F_d
             t_law = self.clock()
@@ -181,6 +197,14 @@ class SlaveNode(NodeBase):
             sup.slave_port_power(np.zeros(self.m), xd_s, F_e, xd_s)
 
         torque_on = state in (SupervisorState.ENGAGED, SupervisorState.HOLD)
+        if torque_on and not np.all(np.isfinite(tau)):
+            reason = (f"non-finite joint torque {tau.tolist()} (state {state.value}): the "
+                      f"controller diverged; MBFC needs K_v*dt below the smallest eigenvalue "
+                      f"of M(q) (kv={self.config.control.kv:g}, dt={self.dt:g} s)")
+            hal.fault(reason)
+            sup.fault(t_start, reason)
+            tau = np.zeros(self.model.nv)
+            torque_on = False
         try:
             if torque_on and hal.state is LifecycleState.INACTIVE:
                 hal.activate()
@@ -196,12 +220,12 @@ class SlaveNode(NodeBase):
 
         # publish
         now = t_write = self.clock()
-        echo_seq, echo_t, echo_hold = self.peer.receiver.echo(now)
+        echo_seq, echo_t, echo_hold = self.peer.echo(now)
         flags = Flags.TORQUE_ON if hal.state is LifecycleState.ACTIVE else Flags.NONE
         if sup.state is SupervisorState.FAULT:
             flags |= Flags.FAULT
         out = SlaveState(
-            seq=self.seq, t_ns=now, x=tuple((x_s + self.offset).tolist()),
+            stream_id=self.stream_id, seq=self.seq, t_ns=now, x=tuple((x_s + self.offset).tolist()),
             xdot=tuple(xd_s.tolist()), force=tuple(F_e.tolist()), mode=_MODE[sup.state],
             flags=flags, echo_seq=echo_seq, echo_t_ns=echo_t, echo_hold_ns=echo_hold,
             energy_out_J=sup.slave_port.out, energy_in_J=sup.slave_port.into,

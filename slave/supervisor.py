@@ -1,19 +1,31 @@
 """The slave's supervisor: state machine, watchdogs, energy flow and passivity control.
 
 Pure: every input, time included, is passed in, so the same object runs in the 1 kHz node and in
-tests. States (:class:`SupervisorState`) and the rules between them:
+tests. The master input of each cycle is summarised in a :class:`MasterView`. A master message
+is *fresh* when it arrived within ``hold_after_ms`` and echoes a slave message sent within
+``max_round_trip_ms`` (freshness by the slave's own clock, so a burst of messages queued during
+an outage is stale however recently it arrived). It is *live* when it is fresh, no second
+master stream is heard (no conflict), and it carries both ``DEADMAN`` and ``ENGAGE_REQUEST``.
+
+States (:class:`SupervisorState`) and the rules between them:
 
 ``IDLE``
-    torque off. Goes ``ENGAGED`` once valid master messages asking to engage have arrived
-    without a gap for ``clean_before_engage_ms``.
+    torque off. Goes ``ENGAGED`` on a fresh request: the supervisor is *armed* (since it last
+    left ``ENGAGED``, or since it coupled to this master stream, it has seen a master message
+    without ``DEADMAN`` and ``ENGAGE_REQUEST`` both set, i.e. the switch released), the input
+    has been live without a gap for ``clean_before_engage_ms``, the loop is on time, and the
+    master's handle is nearly at rest (speed at most ``engage_max_speed``).
 ``ENGAGED``
     the coupling runs (its gains ramp up over ``engage_ramp_s`` after each engagement). Goes
-    ``HOLD`` when no valid master message arrived for ``hold_after_ms``, or when a cycle starts
-    ``late_hold_ms`` late (loop overrun).
+    ``HOLD`` in the same cycle when the dead-man or the request drops (a release seen in any
+    message, even one the newest-only mailbox overwrote), when no fresh master message
+    arrived for ``hold_after_ms``, when a second master stream is heard, or when a cycle
+    starts ``late_hold_ms`` late (loop overrun).
 ``HOLD``
-    coupling off, joint damping on (the slave is brought to rest where it is). Back to
-    ``ENGAGED`` after ``clean_before_engage_ms`` of clean input and loop; torque off (``IDLE``)
-    once the master has been silent for ``torque_off_after_ms``.
+    coupling off, joint damping on: a controlled stop (stop category 1 of IEC 60204-1), the
+    slave brought to rest where it is. Back to ``ENGAGED`` only on a fresh request as from
+    ``IDLE``; torque off (``IDLE``) once no live input has been seen for
+    ``torque_off_after_ms`` (the operator let go, or the master is silent).
 ``FAULT``
     torque off, for good: entered on a HAL fault; only a restart leaves it.
 
@@ -43,7 +55,7 @@ from common.energy import PortEnergy
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["SupervisorState", "Transition", "PortEnergy", "SlaveSupervisor"]
+__all__ = ["SupervisorState", "Transition", "MasterView", "PortEnergy", "SlaveSupervisor"]
 
 NEVER = None
 
@@ -67,6 +79,22 @@ class Transition:
                 "reason": self.reason}
 
 
+@dataclass(frozen=True)
+class MasterView:
+    """What the supervisor needs of the master input at one cycle (all in the slave's clock).
+
+    The node builds it from ``common.node.PeerInput``; tests build it by hand.
+    """
+
+    age_ns: int | None = None  # since the newest accepted master message arrived; None: none
+    round_trip_age_ns: int | None = None  # now - its echo_t_ns (our own send time); None: no echo
+    live_flags: bool = False  # that message carries DEADMAN and ENGAGE_REQUEST
+    speed: float = math.inf  # |xdot| of the master handle in that message (m/s)
+    releases: int = 0  # accepted messages without both flags so far (Receiver.released)
+    stream_id: int | None = None  # the master stream the receiver is coupled to
+    conflict: str = ""  # why a second master stream is heard, "" if none
+
+
 class SlaveSupervisor:
     """State machine, watchdogs and passivity control of the slave (module docstring)."""
 
@@ -79,6 +107,12 @@ class SlaveSupervisor:
         self.transition_count = 0
         self.engaged_at_ns: int | None = None
         self._clean_since_ns: int | None = None
+        self._live_at_ns: int | None = None
+        self._stream_id: int | None = None
+        self._releases = 0
+        self._armed = False
+        self.conflict = ""
+        self._round_trip_ns = round(config.max_round_trip_ms * 1e6)
         self._hold_ns = round(config.hold_after_ms * 1e6)
         self._off_ns = round(config.torque_off_after_ms * 1e6)
         self._late_ns = round(config.late_hold_ms * 1e6)
@@ -102,14 +136,13 @@ class SlaveSupervisor:
         self.state, self.reason = new, reason
         self.engaged_at_ns = t_ns if new is SupervisorState.ENGAGED else None
 
-    def update(self, t_ns: int, last_valid_rx_ns: int | None, peer_wants_engage: bool,
-               hal_fault: str = "", lateness_ns: int = 0) -> SupervisorState:
-        """Advance the state machine for the cycle at ``t_ns``.
+    def update(self, t_ns: int, master: MasterView, hal_fault: str = "",
+               lateness_ns: int = 0) -> SupervisorState:
+        """Advance the state machine for the cycle at ``t_ns`` (module docstring).
 
         Args:
             t_ns: this cycle's time.
-            last_valid_rx_ns: receive time of the newest valid master message, None if none.
-            peer_wants_engage: that message asks to engage (dead-man pressed).
+            master: the master input at this cycle.
             hal_fault: the HAL's fault reason, "" if none.
             lateness_ns: how late this cycle started.
         """
@@ -119,33 +152,52 @@ class SlaveSupervisor:
         if hal_fault:
             self._go(t_ns, SupervisorState.FAULT, f"HAL fault: {hal_fault}")
             return self.state
-        age = math.inf if last_valid_rx_ns is None else t_ns - last_valid_rx_ns
-        fresh = age <= self._hold_ns
+        self.conflict = master.conflict
+        released = False
+        if master.stream_id != self._stream_id:
+            self._stream_id, self._releases, self._armed = master.stream_id, master.releases, False
+        elif master.releases != self._releases:
+            self._releases, self._armed, released = master.releases, True, True
+        arrived = master.age_ns is not None and master.age_ns <= self._hold_ns
+        echoed = (master.round_trip_age_ns is not None
+                  and 0 <= master.round_trip_age_ns <= self._round_trip_ns)
+        fresh = arrived and echoed
+        live = fresh and not master.conflict and master.live_flags
         late = lateness_ns > self._late_ns
-        if not fresh or late or not peer_wants_engage:
+        if live:
+            self._live_at_ns = t_ns
+        if not live or late:
             self._clean_since_ns = None
         elif self._clean_since_ns is None:
             self._clean_since_ns = t_ns
         clean = self._clean_since_ns is not None and t_ns - self._clean_since_ns >= self._clean_ns
+        request = self._armed and clean and master.speed <= c.engage_max_speed
 
         if self.state is SupervisorState.ENGAGED:
             if late:
                 self.late_holds += 1
                 self._go(t_ns, SupervisorState.HOLD,
                          f"loop overrun: cycle started {lateness_ns / 1e6:.1f} ms late")
-            elif not fresh:
+            elif master.conflict:
+                self._go(t_ns, SupervisorState.HOLD, master.conflict)
+            elif not arrived:
                 self._go(t_ns, SupervisorState.HOLD,
                          f"no valid master message for {c.hold_after_ms:g} ms")
-            elif not peer_wants_engage:
-                self._go(t_ns, SupervisorState.HOLD, "master released the coupling")
+            elif not echoed:
+                self._go(t_ns, SupervisorState.HOLD,
+                         f"master messages stale: round trip over {c.max_round_trip_ms:g} ms")
+            elif released or not master.live_flags:
+                self._go(t_ns, SupervisorState.HOLD, "dead-man released")
         elif self.state is SupervisorState.HOLD:
-            if age > self._off_ns:
+            if self._live_at_ns is None or t_ns - self._live_at_ns > self._off_ns:
                 self._go(t_ns, SupervisorState.IDLE,
-                         f"no valid master message for {c.torque_off_after_ms:g} ms: torque off")
-            elif clean:
-                self._go(t_ns, SupervisorState.ENGAGED, "master input clean again: re-engaged")
-        elif self.state is SupervisorState.IDLE and clean:
-            self._go(t_ns, SupervisorState.ENGAGED, "master present and asking to engage")
+                         f"no live operator for {c.torque_off_after_ms:g} ms: torque off")
+            elif request:
+                self._go(t_ns, SupervisorState.ENGAGED, "fresh request from the master: engaged")
+        elif self.state is SupervisorState.IDLE and request:
+            self._go(t_ns, SupervisorState.ENGAGED, "fresh request from the master: engaged")
+        if self.state is SupervisorState.ENGAGED:
+            self._armed = False  # the next engagement needs another release and press
         return self.state
 
     def fault(self, t_ns: int, reason: str) -> None:
@@ -206,4 +258,6 @@ class SlaveSupervisor:
                           "cycles": self.passivity_cycles,
                           "max_added_damping": self.max_added_damping},
             "late_holds": self.late_holds,
+            "armed": self._armed,
+            "conflict": self.conflict,
         }

@@ -33,10 +33,13 @@ from common.messages import (
 )
 
 WIRE_FORMAT_DOC = Path(__file__).resolve().parents[1] / "docs" / "wire-format.md"
+MASTER_STREAM = 0x1234_5678_9ABC_DEF0
+SLAVE_STREAM = 0x0FED_CBA9_8765_4321
 
 
 def master(seq: int = 7, **changes: object) -> MasterState:
     fields: dict[str, object] = {
+        "stream_id": MASTER_STREAM,
         "seq": seq,
         "t_ns": 1_000_000 + seq,
         "x": (0.1, -0.2),
@@ -83,6 +86,7 @@ def state_messages(draw: st.DrawFn) -> MasterState | SlaveState:
     has_echo = draw(st.booleans())
     cls = draw(st.sampled_from([MasterState, SlaveState]))
     return cls(
+        stream_id=draw(st.integers(1, 2**64 - 1)),
         seq=draw(st.integers(0, 2**64 - 1)),
         t_ns=draw(st.integers(0, 2**63 - 1)),
         x=vector(limits.x_m),
@@ -121,6 +125,7 @@ def test_wire_layout_is_the_documented_positional_array() -> None:
     assert wire(msg) == [
         SCHEMA_VERSION,
         MessageKind.MASTER_STATE,
+        msg.stream_id,
         msg.seq,
         msg.t_ns,
         msg.echo_seq,
@@ -134,7 +139,7 @@ def test_wire_layout_is_the_documented_positional_array() -> None:
         0.5,
         0.25,
     ]
-    assert encode(msg)[0] == 0x9E  # fixarray of 14
+    assert encode(msg)[0] == 0x9F  # fixarray of 15
 
 
 def _doc_example() -> tuple[bytes, str]:
@@ -147,6 +152,7 @@ def _doc_example() -> tuple[bytes, str]:
 def test_documented_example_hex_is_what_encode_produces() -> None:
     data, text = _doc_example()
     expected = SlaveState(
+        stream_id=0x0123_4567_89AB_CDEF,
         seq=42,
         t_ns=1_000_000_000,
         x=(0.5, -0.25),
@@ -190,18 +196,20 @@ def test_wrong_kind() -> None:
 @pytest.mark.parametrize(
     ("index", "value"),
     [
-        (2, 1.0),  # seq float
-        (2, True),  # seq bool
-        (3, "1"),  # t_ns string
-        (4, None),  # echo_seq nil
-        (7, 1.0),  # mode float
-        (8, b"\x01"),  # flags bin
-        (9, 0.1),  # x scalar
-        (9, {"a": 1}),  # x map
-        (10, [1, 2]),  # integers in a float vector
-        (11, [1.0, "2"]),
-        (12, 1),  # energy integer
-        (13, None),
+        (2, 1.0),  # stream_id float
+        (2, [1]),  # stream_id array
+        (3, 1.0),  # seq float
+        (3, True),  # seq bool
+        (4, "1"),  # t_ns string
+        (5, None),  # echo_seq nil
+        (8, 1.0),  # mode float
+        (9, b"\x01"),  # flags bin
+        (10, 0.1),  # x scalar
+        (10, {"a": 1}),  # x map
+        (11, [1, 2]),  # integers in a float vector
+        (12, [1.0, "2"]),
+        (13, 1),  # energy integer
+        (14, None),
     ],
 )
 def test_wrong_types(index: int, value: object) -> None:
@@ -219,12 +227,12 @@ def test_not_an_array() -> None:
 @pytest.mark.parametrize(
     "mutate",
     [
-        lambda m: m[:-1],  # 13 elements
-        lambda m: [*m, 0.0],  # 15 elements
-        lambda m: m[:9] + [[0.1], m[10], m[11]] + m[12:],  # x shorter than xdot/force
-        lambda m: m[:9] + [m[9], m[10], [1.0, 2.0, 3.0]] + m[12:],  # force longer
-        lambda m: m[:9] + [[], [], []] + m[12:],  # empty vectors
-        lambda m: m[:9] + [[0.0] * 7] * 3 + m[12:],  # beyond max_dim
+        lambda m: m[:-1],  # 14 elements
+        lambda m: [*m, 0.0],  # 16 elements
+        lambda m: m[:10] + [[0.1], m[11], m[12]] + m[13:],  # x shorter than xdot/force
+        lambda m: m[:10] + [m[10], m[11], [1.0, 2.0, 3.0]] + m[13:],  # force longer
+        lambda m: m[:10] + [[], [], []] + m[13:],  # empty vectors
+        lambda m: m[:10] + [[0.0] * 7] * 3 + m[13:],  # beyond max_dim
         lambda m: [],  # empty array
     ],
 )
@@ -243,16 +251,16 @@ def test_too_long_input() -> None:
 
 
 @pytest.mark.parametrize("value", [math.nan, math.inf, -math.inf])
-@pytest.mark.parametrize("index", [9, 10, 11, 12, 13])
+@pytest.mark.parametrize("index", [10, 11, 12, 13, 14])
 def test_nonfinite(index: int, value: float) -> None:
     bad = wire(master())
-    if index <= 11:
+    if index <= 12:
         bad[index] = [bad[index][0], value]
     else:
         bad[index] = value
     assert rejected(bad) is Reason.NONFINITE
     with pytest.raises(MessageError) as info:  # the sender refuses it too
-        field = ["x", "xdot", "force", "energy_out_J", "energy_in_J"][index - 9]
+        field = ["x", "xdot", "force", "energy_out_J", "energy_in_J"][index - 10]
         encode(master(**{field: bad[index]}))
     assert info.value.reason is Reason.NONFINITE
 
@@ -279,12 +287,14 @@ def test_magnitude(field: str, value: object) -> None:
 @pytest.mark.parametrize(
     ("index", "value"),
     [
-        (2, -1),  # negative seq
-        (3, -5),  # negative time
-        (4, -2),  # echo_seq below NO_ECHO
-        (6, -1),  # negative hold
-        (7, 9),  # unknown mode
-        (8, 1 << 7),  # unknown flag bit
+        (2, 0),  # stream id 0 is not a stream
+        (2, -1),  # negative stream id
+        (3, -1),  # negative seq
+        (4, -5),  # negative time
+        (5, -2),  # echo_seq below NO_ECHO
+        (7, -1),  # negative hold
+        (8, 9),  # unknown mode
+        (9, 1 << 7),  # unknown flag bit
     ],
 )
 def test_out_of_range_values(index: int, value: int) -> None:
@@ -296,7 +306,7 @@ def test_out_of_range_values(index: int, value: int) -> None:
 def test_echo_fields_must_be_zero_without_echo() -> None:
     bad = wire(master(echo_seq=NO_ECHO, echo_t_ns=0, echo_hold_ns=0))
     decode(msgpack.packb(bad), MasterState)
-    bad[6] = 5
+    bad[7] = 5
     assert rejected(bad) is Reason.VALUE
 
 
@@ -328,7 +338,7 @@ def test_encode_rejects_bad_field_types() -> None:
 
 def test_message_error_is_a_value_error_with_reason() -> None:
     with pytest.raises(ValueError, match="truncated"):
-        decode(b"\x9e", MasterState)
+        decode(b"\x9f", MasterState)
 
 
 # --- fuzz ------------------------------------------------------------------------------------
@@ -379,7 +389,7 @@ def test_fuzz_mutated_valid_messages(msg: MasterState | SlaveState, data: st.Dat
 
 
 @settings(max_examples=300, deadline=None)
-@given(state_messages(), st.integers(0, 13), msgpack_objects)
+@given(state_messages(), st.integers(0, 14), msgpack_objects)
 def test_fuzz_replaced_fields(msg: MasterState | SlaveState, index: int, value: object) -> None:
     obj = wire(msg)
     obj[index] = value
@@ -417,7 +427,8 @@ def test_receiver_counts_decode_failures_by_reason() -> None:
     assert receiver.receive(b"\xc1", 1) is None
     assert receiver.receive(encode(master())[:-1], 2) is None
     assert (
-        receiver.receive(encode(SlaveState(seq=1, t_ns=1, x=(0.0,), xdot=(0.0,), force=(0.0,))), 3)
+        receiver.receive(encode(SlaveState(stream_id=SLAVE_STREAM, seq=1, t_ns=1, x=(0.0,),
+                                           xdot=(0.0,), force=(0.0,))), 3)
         is None
     )
     counts = receiver.counters.to_dict()
@@ -430,24 +441,116 @@ def test_receiver_counts_decode_failures_by_reason() -> None:
     assert counts["decoded_ok"] == 0 and receiver.newest is None
 
 
-def test_receiver_restart_needs_peer_restarted() -> None:
+def test_nested_arrays_and_any_exception_stay_message_errors() -> None:
+    # ~1,000 nested arrays in 1,021 bytes: a repr of it raises RecursionError
+    assert rejected(b"\x91" * 1020 + b"\x01") is Reason.VERSION
+    for depth in (2, 31, 200, 1023):
+        data = b"\x9f" + b"\x91" * depth + b"\x01"
+        assert rejected(data) in (Reason.VERSION, Reason.TRUNCATED, Reason.LENGTH)
+        element = [[[]]] * 13
+        assert rejected([SCHEMA_VERSION, 1, *element]) is Reason.TYPE
     receiver = Receiver(MasterState)
-    for seq in range(100, 105):
-        receiver.accept(master(seq), seq)
-    # the peer restarts: its sequence starts again from 0, which is dropped ...
-    assert not receiver.accept(master(0), 1_000)
-    assert not receiver.accept(master(1), 1_001)
-    # ... until the transport reports the fresh liveliness appearance
-    receiver.peer_restarted()
-    assert receiver.accept(master(2), 1_002)
-    assert receiver.counters.restarts == 1 and receiver.last_seq == 2
-    assert receiver.accept(master(3), 1_003)
-    assert not receiver.accept(master(1), 1_004)  # the new sequence is filtered as usual
-    # an appearance that was not a restart (reconnect) changes nothing for increasing seqs
-    receiver.peer_restarted()
-    assert receiver.accept(master(4), 1_005)
-    assert receiver.counters.restarts == 1
-    assert not receiver.accept(master(0), 1_006)  # the permission was used up
+    assert receiver.receive(b"\x91" * 1020 + b"\x01", 1) is None
+    assert receiver.counters.rejected[Reason.VERSION] == 1
+
+
+def test_error_messages_never_contain_untrusted_values() -> None:
+    secret = "x" * 40
+    for obj in ([secret], [SCHEMA_VERSION, secret], [SCHEMA_VERSION, 1, secret, *range(12)]):
+        with pytest.raises(MessageError) as info:
+            decode(msgpack.packb(obj), MasterState)
+        assert secret not in str(info.value)
+
+
+def other(seq: int, stream: int = 0xBAD, **changes: object) -> MasterState:
+    return master(seq, stream_id=stream, **changes)
+
+
+def test_one_stream_only_and_a_second_is_a_conflict() -> None:
+    ms = 1_000_000
+    receiver = Receiver(MasterState)
+    assert receiver.accept(master(1), 1 * ms)
+    assert receiver.stream_id == MASTER_STREAM and receiver.conflict(1 * ms) == ""
+    # an intruder with any seq is never accepted while the coupled stream is heard
+    for i, seq in enumerate((10**9, 2, 0, 2**64 - 1)):
+        assert not receiver.accept(other(seq), (2 + i) * ms)
+    assert receiver.counters.rejected[Reason.OTHER_STREAM] == 4
+    assert "two masters" in receiver.conflict(6 * ms)
+    assert receiver.accept(master(2), 6 * ms) and receiver.newest == master(2)
+    # the conflict lasts a window after the intruder's last message, then clears
+    assert receiver.conflict(5 * ms + 499 * ms) != ""
+    assert receiver.conflict(5 * ms + 500 * ms) == ""
+    counters = receiver.counters
+    assert counters.received == counters.accepted + counters.rejected_total
+
+
+def test_a_silent_stream_gives_way_to_a_new_one() -> None:
+    ms = 1_000_000
+    receiver = Receiver(MasterState)
+    receiver.accept(master(500), 0)
+    assert not receiver.accept(other(0), 100 * ms)  # restart too soon: still a conflict
+    assert receiver.accept(other(1), 601 * ms)  # the old stream silent > window (and the new one)
+    assert receiver.stream_id == 0xBAD and receiver.counters.stream_changes == 2
+    assert receiver.accept(other(2), 602 * ms) and not receiver.accept(master(501), 603 * ms)
+
+
+def test_forged_sequence_on_the_same_stream_is_a_conflict_and_cannot_lock_out() -> None:
+    ms = 1_000_000
+    receiver = Receiver(MasterState)
+    t = 0
+    for seq in range(10):
+        receiver.accept(master(seq), t)
+        t += ms
+    # a forger copies the stream id with a huge seq: a jump, refused while the stream is live
+    assert not receiver.accept(master(10**9), t)
+    assert receiver.counters.rejected[Reason.JUMP] == 1 and "two masters" in receiver.conflict(t)
+    # the forger's plausible next seq is accepted once, then the real one is a duplicate
+    assert receiver.accept(master(10), t + 1)
+    assert not receiver.accept(master(10), t + 2)
+    assert receiver.counters.rejected[Reason.DUPLICATE] == 1
+    # a forger ahead by less than the jump limit, sending faster: the real stream goes stale
+    seq = 1_010
+    for _ in range(40):
+        t += ms
+        assert receiver.accept(master(seq, t_ns=10**9), t)
+        assert not receiver.accept(master(seq - 1_000), t + 1)
+        seq += 1
+    assert receiver.conflict(t)
+    # the forger stops; the real stream keeps sending: re-based after 50 ms, never locked out
+    real = 51
+    while not receiver.accept(master(real), t):
+        t += ms
+        real += 1
+    assert t <= receiver.newest_t_receive_ns and receiver.counters.restarts == 1
+    assert receiver.accept(master(real + 1), t + ms)
+    assert receiver.conflict(t + ms) != "" and receiver.conflict(t + 501 * ms) == ""
+
+
+def test_a_replay_after_silence_is_not_taken_for_a_restart() -> None:
+    receiver = Receiver(MasterState)
+    assert receiver.accept(master(50), 0)
+    assert not receiver.accept(master(50), 10**9)  # replayed a second later
+    assert not receiver.accept(master(40), 10**9 + 1)
+    assert receiver.counters.restarts == 0 and receiver.conflict(10**9 + 1) == ""
+    assert receiver.accept(master(51), 10**9 + 2)
+
+
+def test_plain_reordering_is_not_a_conflict() -> None:
+    receiver = Receiver(MasterState)
+    assert receiver.accept(master(10), 1)
+    assert receiver.accept(master(12), 2)
+    assert not receiver.accept(master(11), 3)  # one late message
+    assert receiver.counters.rejected[Reason.STALE] == 1 and receiver.conflict(3) == ""
+
+
+def test_releases_are_counted_even_when_superseded() -> None:
+    receiver = Receiver(MasterState)
+    live = Flags.DEADMAN | Flags.ENGAGE_REQUEST
+    receiver.accept(master(1, flags=live), 1)
+    receiver.accept(master(2, flags=Flags.DEADMAN), 2)  # request dropped
+    receiver.accept(master(3, flags=Flags.ENGAGE_REQUEST), 3)  # dead-man released
+    receiver.accept(master(4, flags=live), 4)
+    assert receiver.released == 2 and receiver.newest.flags == live
 
 
 def test_receiver_reset_forgets_sequence_keeps_counters() -> None:
@@ -462,7 +565,8 @@ def test_receiver_reset_forgets_sequence_keeps_counters() -> None:
 
 def test_echo_fields_from_receiver() -> None:
     receiver = Receiver(SlaveState)
-    peer = SlaveState(seq=9, t_ns=123_456, x=(0.0,), xdot=(0.0,), force=(0.0,))
+    peer = SlaveState(stream_id=SLAVE_STREAM, seq=9, t_ns=123_456, x=(0.0,), xdot=(0.0,),
+                      force=(0.0,))
     receiver.accept(peer, 10_000)
     assert receiver.echo(10_750) == (9, 123_456, 750)
     assert receiver.age_ns(10_750) == 750
@@ -491,6 +595,7 @@ def test_rtt_is_independent_of_clock_offsets(offset_slave_ns: int) -> None:
     t_slave_send = t_slave_receive + hold
     echo_seq, echo_t_ns, echo_hold_ns = slave_receiver.echo(t_slave_send)
     reply = SlaveState(
+        stream_id=SLAVE_STREAM,
         seq=1,
         t_ns=t_slave_send,
         x=(0.0,),

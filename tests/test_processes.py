@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from common.messages import Flags, MasterState, Mode, encode
+from common.messages import SCHEMA_VERSION, Flags, MasterState, Mode, encode
 from common.transport import Keys, Side, ZenohSettings
 from sim.demo import free_port, wait_for_line
 
@@ -168,9 +168,12 @@ def test_killed_master_gives_hold_then_torque_off_and_restart_reengages_without_
     assert np.max(np.abs(tau[20:26])) < 0.05  # N m over the first cycles engaged
 
 
+STREAM = 0x7E57_0000_0000_0001
+
+
 def raw_message(seq: int, **over) -> bytes:
     """A wire message built field by field, to send what ``encode`` would refuse."""
-    fields = [1, 1, seq, time.monotonic_ns(), -1, 0, 0, int(Mode.ENGAGED),
+    fields = [SCHEMA_VERSION, 1, STREAM, seq, time.monotonic_ns(), -1, 0, 0, int(Mode.ENGAGED),
               int(Flags.DEADMAN | Flags.ENGAGE_REQUEST), [0.0, 0.0], [0.0, 0.0], [0.0, 0.0],
               0.0, 0.0]
     for index, value in over.items():
@@ -192,15 +195,17 @@ def test_bad_messages_on_the_slave_input_are_rejected_counted_and_never_applied(
                                        msgpack.unpackb(sample.payload.to_bytes())))
         assert wait_until(lambda: statuses, 20.0)
         pub = session.declare_publisher(keys.master_state)
-        valid = encode(MasterState(seq=50, t_ns=time.monotonic_ns(), x=(0.0, 0.0),
+        valid = encode(MasterState(stream_id=STREAM, seq=50, t_ns=time.monotonic_ns(),
+                                   x=(0.0, 0.0),
                                    xdot=(0.0, 0.0), force=(0.0, 0.0), mode=Mode.ENGAGED,
                                    flags=Flags.DEADMAN | Flags.ENGAGE_REQUEST))
         bad = [
             b"\x00garbage\xff",  # not MessagePack / malformed
             raw_message(60, f0=99),  # foreign schema version
-            raw_message(61, f9=[float("nan"), 0.0]),  # NaN position
-            raw_message(62, f11=[1e9, 0.0]),  # absurd force
-            raw_message(63, f9=[0.0, 0.0, 0.0]),  # wrong length
+            raw_message(61, f10=[float("nan"), 0.0]),  # NaN position
+            raw_message(62, f12=[1e9, 0.0]),  # absurd force
+            raw_message(63, f10=[0.0, 0.0, 0.0]),  # wrong length
+            b"\x91" * 1020 + b"\x01",  # ~1,000 nested arrays: once a RecursionError
         ]
         for payload in [valid, *bad, valid, raw_message(40)]:  # then a replay and a stale one
             pub.put(payload)
@@ -214,7 +219,7 @@ def test_bad_messages_on_the_slave_input_are_rejected_counted_and_never_applied(
     rejected = status["messages"]["rejected"]
     assert status["messages"]["accepted"] == 1
     assert rejected["malformed"] + rejected["truncated"] + rejected["trailing"] == 1
-    assert rejected["version"] == 1
+    assert rejected["version"] == 2
     assert rejected["nonfinite"] == 1
     assert rejected["magnitude"] == 1
     assert rejected["length"] == 1

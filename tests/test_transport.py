@@ -313,46 +313,73 @@ def test_both_directions_and_status(links: tuple[Link, Link]) -> None:
 
 def test_liveliness_disappears_when_the_peer_closes_and_restart_is_seen(port: int) -> None:
     slave = Link(Side.SLAVE, "testbot", slave_settings(port))
-    receiver = Receiver(MasterState)
+    receiver = Receiver(MasterState, stream_window_ns=200_000_000)
+    slave.set_state_filter(receiver.receive)
     try:
         master = Link(Side.MASTER, "testbot", master_settings(port))
         with master:
             assert wait_until(lambda: slave.peer_alive)
-            deliver(master, slave, encode(_master_state(seq=100)))
+            deliver(master, slave, encode(_master_state(seq=100, stream=1)))
             item = slave.poll()
-            assert item is not None and receiver.receive(*item) is not None
+            assert item is not None and item[0].stream_id == 1
             t0 = time.monotonic()
         assert time.monotonic() - t0 < 1.0  # close is quick
         assert master.closed
         assert wait_until(lambda: not slave.peer_alive)
         assert slave.peer_disappearances == 1
 
-        # the master process restarts: its sequence starts again from 0
+        # the master process restarts with a new stream id; its sequence starts again from 0
         with Link(Side.MASTER, "testbot", master_settings(port)) as master:
             assert wait_until(lambda: slave.peer_appearances == 2 and slave.peer_alive)
-            deliver(master, slave, encode(_master_state(seq=0)))
+            time.sleep(0.25)  # the old stream has been silent for the receiver's window
+            deliver(master, slave, encode(_master_state(seq=0, stream=2)))
             item = slave.poll()
             assert item is not None
             kinds = []
             while (event := slave.poll_peer_event()) is not None:
                 kinds.append(event.kind)
-                if event.kind is PeerEventKind.APPEARED:
-                    receiver.peer_restarted()
             assert kinds == [
                 PeerEventKind.APPEARED,
                 PeerEventKind.DISAPPEARED,
                 PeerEventKind.APPEARED,
             ]
-            accepted = receiver.receive(*item)
-            assert accepted is not None and accepted.seq == 0
-            assert receiver.counters.restarts == 1
+            accepted, _ = item
+            assert accepted.seq == 0 and accepted.stream_id == 2
+            assert receiver.counters.stream_changes == 2 and receiver.stream_id == 2
     finally:
         slave.close()
 
 
-def _master_state(seq: int) -> MasterState:
+def test_filtered_mailbox_keeps_the_newest_valid_message_under_junk(
+    links: tuple[Link, Link],
+) -> None:
+    master, slave = links
+    receiver = Receiver(MasterState)
+    slave.set_state_filter(receiver.receive)
+    deliver(master, slave, encode(_master_state(seq=1, stream=7)))
+    master.publish_state(encode(_master_state(seq=2, stream=7)))
+    for i in range(200):
+        master.publish_state(b"\x91" * 1020 + b"\x01" if i % 2 else b"junk")
+    # DROP congestion control may drop part of the burst: wait until what comes has come
+    assert wait_until(lambda: receiver.counters.rejected_total >= 1)
+    count, since = -1, time.monotonic()
+    while time.monotonic() - since < 0.2:
+        if receiver.counters.received != count:
+            count, since = receiver.counters.received, time.monotonic()
+        time.sleep(0.01)
+    item = slave.poll()
+    # junk never displaced the newest valid message (seq 2, or 1 if DROP congestion control
+    # dropped 2 on a loaded machine)
+    assert item is not None and item[0] == receiver.newest and item[0].seq in (1, 2)
+    counters = receiver.counters
+    assert counters.received == counters.accepted + counters.rejected_total
+    assert slave.state_samples == counters.received and slave.state_filter_errors == 0
+
+
+def _master_state(seq: int, stream: int = 1) -> MasterState:
     return MasterState(
-        seq=seq, t_ns=time.monotonic_ns(), x=(0.0, 0.0), xdot=(0.0, 0.0), force=(0.0, 0.0)
+        stream_id=stream, seq=seq, t_ns=time.monotonic_ns(), x=(0.0, 0.0), xdot=(0.0, 0.0),
+        force=(0.0, 0.0)
     )
 
 
