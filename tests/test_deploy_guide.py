@@ -263,7 +263,8 @@ def get(config: zenoh.Config, key: str) -> object:
 
 def test_every_file_the_guide_names_exists() -> None:
     """Repository paths in the guide, in backticks or commands: deploy/..., sim/..., docs/...,
-    tests/..., bench/..., common/..., slave/...; globs must match something."""
+    tests/..., bench/..., common/..., slave/...; globs must match something. Files the guide
+    has the operator make (certificates, leader.toml) are not repository paths."""
     text = guide_text()
     refs = set(
         re.findall(
@@ -278,6 +279,11 @@ def test_every_file_the_guide_names_exists() -> None:
             assert list(ROOT.glob(ref)), ref
         else:
             assert (ROOT / ref).exists(), ref
+    # The table at the top names files relative to deploy/.
+    in_table = re.findall(r"`((?:zenoh|systemd|tls|can)/[\w.-]+\.\w+)`", text)
+    assert len(in_table) >= 15
+    for ref in in_table:
+        assert (DEPLOY / ref).is_file(), ref
 
 
 VARIANTS = ((), ("sim",), ("tls",), ("sim", "tls"))
