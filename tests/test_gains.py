@@ -205,3 +205,28 @@ def test_experiments_exit_non_zero_when_a_run_goes_non_finite(tmp_path, jobs):
     assert "MBFC on" in result.stderr
     assert "nan" not in result.stdout.lower()  # no table of NaN
     assert not (tmp_path / "out" / "summary.json").exists()
+
+
+_REFUSING_NODE = """
+import sys
+from common.config import ConfigError
+from common.process import run
+
+class RefusingNode:
+    def __init__(self, config, hal, link, record_capacity=0):
+        raise ConfigError("control.kv: robot paper_2dof: refused by the gain check")
+
+raise SystemExit(run("slave", RefusingNode, sys.argv[1:]))
+"""
+
+
+def test_a_node_that_refuses_its_gains_exits_2_without_a_traceback():
+    """The slave process's path for check_gains raising at node construction."""
+    from sim.demo import free_port
+
+    result = subprocess.run(
+        [sys.executable, "-c", _REFUSING_NODE, "--hal", "sim", "--listen",
+         f"tcp/127.0.0.1:{free_port()}"], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 2, result.stderr
+    assert "Traceback" not in result.stderr
+    assert "error: control.kv: robot paper_2dof: refused by the gain check" in result.stderr

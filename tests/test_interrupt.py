@@ -207,3 +207,36 @@ def test_help_documents_the_exit_statuses(args):
     assert result.returncode == 0, result.stderr
     assert "exit status" in result.stdout
     assert "SIGINT" in result.stdout and "SIGTERM" in result.stdout
+
+
+# -- start-up of python -m slave / master (common.process.run) ---------------------------------
+_SLOW_START = """
+import sys, time
+from common.process import run
+
+class SlowStartNode:
+    recorder = None
+    def __init__(self, config, hal, link, record_capacity=0):
+        self.hal, self.loop = hal, None
+    def start(self):
+        print("starting", flush=True)
+        time.sleep(60)  # a HAL that takes long to come up
+    def step(self, cycle, deadline_ns):
+        pass
+    def shutdown(self):
+        print("shutdown", flush=True)
+    def status(self):
+        return {}
+
+raise SystemExit(run("slave", SlowStartNode, sys.argv[1:]))
+"""
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_a_signal_during_start_up_stops_the_start_up_with_status_0(tmp_path, commands, sig):
+    c = Command(["-c", _SLOW_START, "--hal", "sim", "--listen",
+                 f"tcp/127.0.0.1:{free_port()}"], tmp_path)
+    commands.append(c)
+    c.wait_for_output("starting")
+    check_clean_stop(c, sig, False, 0)
+    assert "shutdown" in c.out.read_text()  # the node's torque-off path ran
