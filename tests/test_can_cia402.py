@@ -275,8 +275,11 @@ class Rig:
         """One control period: RPDO1, SYNC, then read until the drive has a full sample."""
         for msg in self.drive.command_frames(torque_joint_Nm):
             self.host_bus.send(msg)
+        while (msg := self.host_bus.recv(0.0)) is not None:  # what came before the SYNC
+            self.drive.on_frame(msg)
         for _ in range(syncs):
             self.host_bus.send(sync_frame())
+            self.drive.sync_sent()
         deadline = time.monotonic() + 2.0
         while not self.drive.sample_ready:
             assert time.monotonic() < deadline, "no TPDO1 + TPDO2 within 2 s"
@@ -543,8 +546,9 @@ def test_disable_turns_torque_off(rig):
 def test_drive_dropping_out_is_a_fault_not_re_enabled(rig):
     rig.drive.configure()
     rig.enable()
-    # someone else takes the node to pre-operational and back: the power stage drops
-    rig.spy.send(nmt_frame(0x80, NODE))
+    # someone else stops the node and starts it again: NMT stopped is an abort connection
+    # event (CiA 402), the 0x6007 action (disable voltage, as configured) drops the power stage
+    rig.spy.send(nmt_frame(0x02, NODE))
     rig.spy.send(nmt_frame(0x01, NODE))
     for _ in range(50):
         rig.cycle(2.0)
@@ -625,7 +629,7 @@ def test_garbage_frames_are_ignored_and_counted(rig):
     # two SYNCs in one cycle: the first sample is stale when the second arrives
     rig.cycle(1.0, syncs=2)
     assert rig.drive.counters.stale == 2  # one TPDO1 and one TPDO2
-    assert rig.drive.counters.garbage == len(garbage) + 2
+    assert rig.drive.counters.garbage == len(garbage)
 
 
 @given(st.sampled_from([0x080, 0x180, 0x280, 0x580, 0x700]), st.binary(max_size=8),

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from common.can.hal import CanSlaveHal
-from common.can.hardware import load_hardware
+from common.can.hardware import DeadmanInput, HeartbeatConfig, load_hardware
 from common.config import NodeConfig
 from common.hal import HalError, LifecycleState
 from common.model import load
@@ -23,7 +23,11 @@ from sim.hal import SimSlaveHal
 from sim.plant import SlavePlant
 
 ROOT = Path(__file__).resolve().parents[1]
-PAPER = load_hardware(ROOT / "sim" / "hardware" / "paper_2dof.toml")
+SHIPPED = load_hardware(ROOT / "sim" / "hardware" / "paper_2dof.toml")
+# The tests' loops run the emulators in this process and are not real time: on a shared machine
+# they may stall for more than the shipped 50 ms heartbeat consumer time, so they use 1 s. The
+# watchdog tests (test_can_shutdown.py) keep the shipped value.
+PAPER = dataclasses.replace(SHIPPED, heartbeat=HeartbeatConfig(consumer_time_ms=1000))
 _channels = itertools.count()
 NO_FRICTION = FrictionConfig(coulomb=(0.0, 0.0), stiction=(0.0, 0.0), viscous=(0.1, 0.1))
 
@@ -297,7 +301,8 @@ def test_leader_arm_master_reads_the_handle_and_pushes_through_j_transpose():
     from common.can.hardware import LeaderConfig
 
     hw = dataclasses.replace(PAPER, ft_sensor=None, buses={"drives": PAPER.buses["drives"]},
-                             leader=LeaderConfig(robot="paper_2dof", force_limit=5.0))
+                             leader=LeaderConfig(robot="paper_2dof", force_limit=5.0,
+                                                 deadman=DeadmanInput("joint1", 16, True)))
     host, _, plant, dbus, hbus = rig(hw=hw)
     master = CanMasterHal(NodeConfig(), hw, buses=hbus, reply_timeout_s=0.02)
     try:
@@ -370,6 +375,7 @@ def test_device_host_runs_each_period_once_after_the_commands_or_at_the_next_syn
         assert host.steps == steps + 3
     finally:
         stop.set()
+        host.start_thread()  # the devices answer again: cleanup confirms them off by SDO
         hal.cleanup()
         host.stop()
         for bus in [*device_buses.values(), *hal_buses.values()]:

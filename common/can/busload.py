@@ -11,9 +11,13 @@ Frames per control cycle, by device (see :mod:`common.can.hardware` for the iden
 
 - a bus with at least one CiA 402 drive: one SYNC (0 bytes);
 - CiA 402 drive: RPDO1 controlword + target torque (4 bytes) out; TPDO1 statusword +
-  position (6 bytes) and TPDO2 velocity + torque actual (6 bytes) back;
+  position (6 bytes) and TPDO2 velocity + torque actual (6 bytes) back; the drive that reads a
+  leader arm's dead-man switch also TPDO3 digital inputs (4 bytes);
 - MIT motor: one 8-byte command, one 8-byte reply (newer firmware; 6 on older);
 - ATI sensor: one 1-byte strain-gauge request, two 8-byte responses.
+
+The HAL's heartbeat (1 byte every ``[heartbeat] producer_period_ms``, 10 ms by default: 0.06 %
+of a 1 Mbit/s bus) is not a per-cycle frame and is left out.
 
 Above 70 % a bus is marked ``warn``; above 100 % it cannot carry the cycle and is ``refuse``.
 """
@@ -22,7 +26,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from common.can.hardware import HardwareConfig
+from common.can.hardware import DeadmanInput, HardwareConfig
 
 __all__ = ["frame_bits", "BusLoad", "bus_loads", "format_loads", "WARN", "REFUSE"]
 
@@ -62,10 +66,13 @@ def _frames(hw: HardwareConfig, bus: str) -> list[tuple[str, int]]:
     drives = [d for d in hw.drives if d.bus == bus]
     if any(d.protocol == "cia402" for d in drives):
         frames.append(("SYNC", 0))
+    deadman = hw.leader.deadman if hw.leader is not None else None
     for d in drives:
         if d.protocol == "cia402":
             frames += [(f"{d.joint} RPDO1", 4), (f"{d.joint} TPDO1", 6),
                        (f"{d.joint} TPDO2", 6)]
+            if isinstance(deadman, DeadmanInput) and deadman.joint == d.joint:
+                frames.append((f"{d.joint} TPDO3", 4))
         else:
             frames += [(f"{d.joint} command", 8), (f"{d.joint} reply", 8)]
     if hw.ft_sensor is not None and hw.ft_sensor.bus == bus:

@@ -14,9 +14,12 @@ Wire format (CiA 301 / CiA 402, node id ``n``, all fields little-endian)::
     EMCY     0x080+n    [code lo, code hi, error register 0x1001, 5 vendor bytes]
     TPDO1    0x180+n    statusword 0x6041 (u16) | position actual 0x6064 (i32, counts)  6 bytes
     TPDO2    0x280+n    velocity actual 0x606C (i32) | torque actual 0x6077 (i16, per mille)  6
+    TPDO3    0x380+n    digital inputs 0x60FD (u32)  4 bytes; only on a drive that reads a
+                        leader arm's dead-man switch (``DriveConfig.digital_inputs``)
     RPDO1    0x200+n    controlword 0x6040 (u16) | target torque 0x6071 (i16, per mille)  4 bytes
     SDO      0x600+n (request), 0x580+n (response), 8 bytes, expedited transfers
-    NMT error control (boot-up, heartbeat)  0x700+n  [state]
+    NMT error control (boot-up, heartbeat)  0x700+n  [state]; the HAL's own heartbeat on
+                                            0x700 + its node id (see "Watchdog" below)
 
 Statusword, position and velocity (10 bytes) do not fit one classic CAN frame, so velocity and
 measured torque ride in TPDO2. All PDOs are synchronous (transmission type 1): an RPDO received
@@ -41,6 +44,29 @@ The driver walks this machine one step per cycle from what the last TPDO1 report
 re-enables on its own after the drive left OPERATION_ENABLED, and commands zero torque unless
 the drive reports OPERATION_ENABLED, enabling was asked for and no fault is latched.
 
+Samples are tied to the SYNC they answer (:meth:`Cia402Drive.sync_sent`): a TPDO is this
+cycle's sample only if it arrived after this cycle's SYNC, and when the previous SYNC got no
+TPDO at all by the time of this one, the first TPDO after it is taken as the previous SYNC's
+late answer, not as this cycle's sample. (A TPDO carries no SYNC counter; if that first frame
+was in fact this SYNC's and the previous one's was lost, the cost is one more missed cycle.)
+
+Watchdog (CiA 301 heartbeat, CiA 402 0x6007). ``configure`` writes the consumer heartbeat time
+0x1016:01 = (HAL node id << 16) | time in ms, and the abort connection option code 0x6007. The
+HAL produces the heartbeat from its control cycle; the drive starts watching at the first one
+it receives, and if none comes for the consumer time it signals EMCY 0x8130 and takes the
+0x6007 action. The default 2, "disable voltage", switches the power stage off at once
+(transitions 9/12 to SWITCH_ON_DISABLED, the drive's brake logic engages): the same state the
+HAL's own shutdown leaves, reached without the ramps of quick stop (3: the drive keeps
+producing torque while it decelerates, and in CST it ramps the very torque the dead controller
+asked for) or of the fault reaction 0x605E that 1, "fault signal", goes through, and with no
+latched FAULT to reset after a normal exit (a normal exit also stops the heartbeat).
+
+Torque off, confirmed (:meth:`Cia402Drive.confirm_off`, the HAL's every exit path): the RPDO
+with controlword "disable voltage" and target torque 0 is sent and a SYNC applies it (the HAL
+does both); then by SDO target torque 0x6071 = 0 and controlword 0x6040 = 0x0000, and the
+statusword 0x6041 read back must show the drive out of OPERATION_ENABLED (and quick stop); then
+NMT enter pre-operational (:meth:`Cia402Drive.pre_operational_frame`), so no RPDO applies.
+
 Configuration (:meth:`Cia402Drive.configure`) uses canopen's NMT master, SDO client and PDO
 maps over a :class:`canopen.Network` wrapping the injected bus. Blocking SDO transfers need the
 replies fed back while the caller waits, so ``configure`` runs a short-lived
@@ -55,6 +81,7 @@ import logging
 import math
 import struct
 import threading
+import time
 from dataclasses import dataclass
 from enum import Enum
 
@@ -88,6 +115,11 @@ __all__ = [
     "encode_tpdo1",
     "decode_tpdo2",
     "encode_tpdo2",
+    "decode_tpdo3",
+    "encode_tpdo3",
+    "heartbeat_frame",
+    "EMCY_HEARTBEAT",
+    "ABORT_DISABLE_VOLTAGE",
     "decode_emcy",
     "encode_emcy",
     "emcy_text",
@@ -132,6 +164,7 @@ EMCY_BASE = 0x080
 TPDO1_BASE = 0x180
 RPDO1_BASE = 0x200
 TPDO2_BASE = 0x280
+TPDO3_BASE = 0x380
 SDO_TX_BASE = 0x580  # server -> client (responses)
 SDO_RX_BASE = 0x600  # client -> server (requests)
 NMT_ERROR_CONTROL_BASE = 0x700  # boot-up and heartbeat
@@ -143,6 +176,10 @@ NMT_RESET_NODE = 0x81
 NMT_RESET_COMMUNICATION = 0x82
 
 MODE_CYCLIC_SYNC_TORQUE = 10  # 0x6060 value of CST
+ABORT_FAULT = 1  # 0x6007 abort connection option codes (CiA 402)
+ABORT_DISABLE_VOLTAGE = 2
+ABORT_QUICK_STOP = 3
+EMCY_HEARTBEAT = 0x8130  # life guard or heartbeat error
 SUPPORTED_MODE_CST_BIT = 1 << 9  # 0x6502 bit for CST
 DEVICE_PROFILE_402 = 402  # low 16 bits of 0x1000 device type
 TRANSMISSION_SYNCHRONOUS = 1  # PDO transmission type: every SYNC
@@ -150,12 +187,14 @@ TRANSMISSION_SYNCHRONOUS = 1  # PDO transmission type: every SYNC
 RPDO1_LENGTH = 4
 TPDO1_LENGTH = 6
 TPDO2_LENGTH = 6
+TPDO3_LENGTH = 4
 EMCY_LENGTH = 8
 SDO_LENGTH = 8
 
 _RPDO1 = struct.Struct("<Hh")  # controlword, target torque
 _TPDO1 = struct.Struct("<Hi")  # statusword, position actual
 _TPDO2 = struct.Struct("<ih")  # velocity actual, torque actual
+_TPDO3 = struct.Struct("<I")  # digital inputs
 _EMCY = struct.Struct("<HB5s")  # error code, error register, vendor bytes
 
 _INT16_MAX = 0x7FFF
@@ -169,6 +208,7 @@ def cob_ids(node_id: int) -> dict[str, int]:
         "tpdo1": TPDO1_BASE + node_id,
         "rpdo1": RPDO1_BASE + node_id,
         "tpdo2": TPDO2_BASE + node_id,
+        "tpdo3": TPDO3_BASE + node_id,
         "sdo_tx": SDO_TX_BASE + node_id,
         "sdo_rx": SDO_RX_BASE + node_id,
         "heartbeat": NMT_ERROR_CONTROL_BASE + node_id,
@@ -196,10 +236,27 @@ class DriveConfig:
     velocity_units_per_rps: float | None = None  # 0x606C units per motor rev/s; None: counts/s
     direction: int = 1  # +1: positive motor rotation is positive joint rotation; -1 reversed
     zero_offset: float = 0.0  # joint angle when 0x6064 reads 0, rad
+    heartbeat_producer_id: int | None = None  # node id whose heartbeat the drive watches
+    heartbeat_consumer_ms: int = 0  # 0x1016 consumer time, ms (0: no watchdog configured)
+    abort_connection_option: int = ABORT_DISABLE_VOLTAGE  # 0x6007 on a lost heartbeat
+    digital_inputs: bool = False  # map 0x60FD digital inputs into TPDO3 (a dead-man switch)
 
     def __post_init__(self) -> None:
         if not 1 <= self.node_id <= 127:
             raise ValueError(f"DriveConfig.node_id must be 1..127, got {self.node_id!r}")
+        if self.heartbeat_consumer_ms:
+            if not 0 < self.heartbeat_consumer_ms <= 0xFFFF:
+                raise ValueError("DriveConfig.heartbeat_consumer_ms must be 1..65535 ms, got "
+                                 f"{self.heartbeat_consumer_ms!r}")
+            if self.heartbeat_producer_id is None or not (
+                    1 <= self.heartbeat_producer_id <= 127
+                    and self.heartbeat_producer_id != self.node_id):
+                raise ValueError("DriveConfig.heartbeat_producer_id must be another node id "
+                                 f"1..127, got {self.heartbeat_producer_id!r}")
+        if self.abort_connection_option not in (ABORT_FAULT, ABORT_DISABLE_VOLTAGE,
+                                                ABORT_QUICK_STOP):
+            raise ValueError("DriveConfig.abort_connection_option must be 1, 2 or 3, got "
+                             f"{self.abort_connection_option!r}")
         positive = {
             "gear_ratio": self.gear_ratio,
             "rated_torque": self.rated_torque,
@@ -380,6 +437,28 @@ def decode_tpdo2(data: bytes) -> tuple[int, int]:
     return _TPDO2.unpack(bytes(data))
 
 
+def encode_tpdo3(digital_inputs: int) -> bytes:
+    """TPDO3 payload: digital inputs 0x60FD (u32)."""
+    return _TPDO3.pack(digital_inputs)
+
+
+def decode_tpdo3(data: bytes) -> int:
+    """Digital inputs 0x60FD of a TPDO3 payload.
+
+    Raises:
+        ValueError: not 4 bytes.
+    """
+    if len(data) != TPDO3_LENGTH:
+        raise ValueError(f"TPDO3 is {TPDO3_LENGTH} bytes, got {len(data)}")
+    return _TPDO3.unpack(bytes(data))[0]
+
+
+def heartbeat_frame(node_id: int, state: NmtState) -> can.Message:
+    """A CiA 301 heartbeat (0x700 + node id, [NMT state]) as a producer sends it."""
+    return can.Message(arbitration_id=NMT_ERROR_CONTROL_BASE + node_id,
+                       data=bytes([state.value & 0x7F]), is_extended_id=False)
+
+
 # Error codes of CiA 301 / CiA 402 a drive commonly sends; others fall back to their class.
 EMCY_TEXT: dict[int, str] = {
     0x0000: "error reset or no error",
@@ -526,6 +605,7 @@ def joint_velocity_to_units(config: DriveConfig, velocity_rad_s: float) -> int:
 # (index, name, data type, access, PDO-mappable) of the CiA 402 objects this module uses.
 _DRIVE_OBJECTS = (
     (0x603F, "Error code", datatypes.UNSIGNED16, "ro", True),
+    (0x6007, "Abort connection option code", datatypes.INTEGER16, "rw", False),
     (0x6040, "Controlword", datatypes.UNSIGNED16, "rw", True),
     (0x6041, "Statusword", datatypes.UNSIGNED16, "ro", True),
     (0x6060, "Modes of operation", datatypes.INTEGER8, "rw", True),
@@ -536,6 +616,7 @@ _DRIVE_OBJECTS = (
     (0x6072, "Max torque", datatypes.UNSIGNED16, "rw", True),
     (0x6076, "Motor rated torque", datatypes.UNSIGNED32, "rw", False),
     (0x6077, "Torque actual value", datatypes.INTEGER16, "ro", True),
+    (0x60FD, "Digital inputs", datatypes.UNSIGNED32, "ro", True),
     (0x6502, "Supported drive modes", datatypes.UNSIGNED32, "ro", False),
 )
 
@@ -595,10 +676,17 @@ def cia402_object_dictionary(node_id: int, *, rated_torque_mNm: int = 0,
     od.add_object(_variable("COB-ID SYNC", 0x1005, 0, datatypes.UNSIGNED32, "rw", SYNC_COB_ID))
     od.add_object(_variable("COB-ID EMCY", 0x1014, 0, datatypes.UNSIGNED32, "ro",
                             EMCY_BASE + node_id))
+    consumer = ODRecord("Consumer heartbeat time", 0x1016)
+    consumer.add_member(_variable("Highest sub-index supported", 0x1016, 0,
+                                  datatypes.UNSIGNED8, "const", 1))
+    # bits 23..16 the producer's node id, 15..0 the time in ms (0: not watched)
+    consumer.add_member(_variable("Consumer heartbeat time 1", 0x1016, 1,
+                                  datatypes.UNSIGNED32, "rw", 0))
+    od.add_object(consumer)
     _pdo_records(od, node_id, receive=True)
     _pdo_records(od, node_id, receive=False)
-    defaults = {0x6060: 0, 0x6061: 0, 0x6072: 1000, 0x6076: rated_torque_mNm,
-                0x6502: supported_modes}
+    defaults = {0x6007: ABORT_FAULT, 0x6060: 0, 0x6061: 0, 0x6072: 1000,
+                0x6076: rated_torque_mNm, 0x6502: supported_modes}
     for index, name, data_type, access, mappable in _DRIVE_OBJECTS:
         od.add_object(_variable(name, index, 0, data_type, access, defaults.get(index, 0),
                                 mappable))
@@ -638,11 +726,12 @@ class DriveCounters:
 
     tpdo1: int = 0  # valid TPDO1 received
     tpdo2: int = 0  # valid TPDO2 received
+    tpdo3: int = 0  # valid TPDO3 received (digital inputs)
     emcy: int = 0  # valid EMCY received
     heartbeat: int = 0  # boot-up and heartbeat frames
     sdo_responses: int = 0  # SDO responses passed to canopen
     garbage: int = 0  # frames on this node's ids that were malformed or stale, ignored
-    stale: int = 0  # of which: a TPDO superseded in the same cycle before reading()
+    stale: int = 0  # TPDOs that were not the last SYNC's sample (late, or a second one)
     refused: int = 0  # command_frames calls refused (non-finite torque)
     clipped: int = 0  # commands clipped to the torque limit
     cycles: int = 0  # command_frames calls that produced frames
@@ -694,10 +783,13 @@ class Cia402Drive:
         self._position_counts: int | None = None
         self._velocity_units: int | None = None
         self._torque_permille: int | None = None
-        self._new_tpdo1 = False
-        self._new_tpdo2 = False
-        self._tpdo1_this_cycle = 0
-        self._tpdo2_this_cycle = 0
+        self._digital_inputs: int | None = None
+        # per TPDO number: arrived after the last SYNC (a sample of it), seen at all since the
+        # last SYNC, and "the next one answers the previous SYNC" (sync_sent)
+        self._new = {1: False, 2: False, 3: False}
+        self._seen_since_sync = {1: False, 2: False, 3: False}
+        self._late_expected = {1: False, 2: False, 3: False}
+        self._syncs = 0
         self._last_emcy: EmcyRecord | None = None
         self._latched_fault: str | None = None
         self._latched_by_emcy = False  # an EMCY error reset (code 0x00xx) may clear it
@@ -758,6 +850,10 @@ class Cia402Drive:
         self._bootup.clear()
         self._node.nmt.send_command(NMT_RESET_COMMUNICATION)
         booted = self._bootup.wait(timeout_s / 2.0)
+        # A drive that has just booted may drop the first SDO request: ask up to three times
+        # within the presence budget before calling it absent.
+        sdo.RESPONSE_TIMEOUT = timeout_s / 6.0
+        sdo.MAX_RETRIES = 3
         try:
             device_type = sdo[0x1000].raw
         except SdoCommunicationError as exc:
@@ -768,6 +864,9 @@ class Cia402Drive:
                 "and drive power") from exc
         except SdoAbortedError as exc:
             raise DriveConfigurationError(f"{name}: reading device type 0x1000: {exc}") from exc
+        finally:
+            sdo.RESPONSE_TIMEOUT = timeout_s / 2.0
+            sdo.MAX_RETRIES = 1
         if not booted:
             logger.warning("%s: no boot-up after NMT reset communication, but SDO answers", name)
         if device_type & 0xFFFF != DEVICE_PROFILE_402:
@@ -781,14 +880,59 @@ class Cia402Drive:
         self._set_rated_torque()
         self._write(0x6072, self._max_permille, "max torque (per mille)")
         self._write(0x6060, MODE_CYCLIC_SYNC_TORQUE, "modes of operation")
-        display = self._read(0x6061, "modes of operation display")
-        if display != MODE_CYCLIC_SYNC_TORQUE:
-            raise DriveConfigurationError(
-                f"{name}: modes of operation display 0x6061 = {display}, expected "
-                f"{MODE_CYCLIC_SYNC_TORQUE} (cyclic synchronous torque)")
+        self._wait_for_mode(timeout_s)
+        self._configure_watchdog()
         self._map_pdos()
         self._node.nmt.send_command(NMT_START)
         self._nmt_state = NmtState.OPERATIONAL
+
+    def _wait_for_mode(self, timeout_s: float) -> None:
+        """Poll 0x6061 until it shows CST: a drive switches modes in its own time (CiA 402:
+        0x6061 shows the mode once it is in effect), so one read right after writing 0x6060
+        may still show the old one.
+
+        Raises:
+            DriveConfigurationError: 0x6061 did not show 10 within ``timeout_s``.
+        """
+        deadline = time.monotonic() + timeout_s
+        while True:
+            display = self._read(0x6061, "modes of operation display")
+            if display == MODE_CYCLIC_SYNC_TORQUE:
+                return
+            if time.monotonic() >= deadline:
+                raise DriveConfigurationError(
+                    f"{self.config.name}: modes of operation display 0x6061 = {display} "
+                    f"{timeout_s:g} s after writing 0x6060 = {MODE_CYCLIC_SYNC_TORQUE}, "
+                    "expected 10 (cyclic synchronous torque)")
+            time.sleep(0.005)
+
+    def _configure_watchdog(self) -> None:
+        """0x6007 abort connection option and 0x1016:01 consumer heartbeat time (module
+        docstring, "Watchdog"), each read back."""
+        config = self.config
+        self._write(0x6007, config.abort_connection_option, "abort connection option code")
+        if self._read(0x6007, "abort connection option code") != config.abort_connection_option:
+            raise DriveConfigurationError(
+                f"{config.name}: 0x6007 abort connection option code does not read back "
+                f"{config.abort_connection_option}")
+        if not config.heartbeat_consumer_ms:
+            logger.warning("%s: no heartbeat consumer configured: the drive will not notice a "
+                           "dead controller", config.name)
+            return
+        value = (config.heartbeat_producer_id << 16) | config.heartbeat_consumer_ms
+        try:
+            self._node.sdo[0x1016][1].raw = value
+            readback = self._node.sdo[0x1016][1].raw
+        except SdoAbortedError as exc:
+            raise DriveConfigurationError(
+                f"{config.name}: writing 0x1016:01 consumer heartbeat time "
+                f"0x{value:08X} refused: {exc}") from exc
+        except SdoCommunicationError as exc:
+            raise DeviceAbsentError(
+                f"{config.name}: no SDO answer writing 0x1016:01 (consumer heartbeat)") from exc
+        if readback != value:
+            raise DriveConfigurationError(
+                f"{config.name}: 0x1016:01 reads 0x{readback:08X} after writing 0x{value:08X}")
 
     def _set_rated_torque(self) -> None:
         wanted_mNm = round(1000.0 * self.config.rated_torque)
@@ -811,6 +955,8 @@ class Cia402Drive:
             (False, 1): ((0x6041, 0x6064), TPDO1_BASE),
             (False, 2): ((0x606C, 0x6077), TPDO2_BASE),
         }
+        if self.config.digital_inputs:
+            layout[(False, 3)] = ((0x60FD,), TPDO3_BASE)
         for receive, pdo_set in ((True, self._node.rpdo), (False, self._node.tpdo)):
             for number, pdo_map in pdo_set.map.items():
                 wanted = layout.get((receive, number))
@@ -967,7 +1113,6 @@ class Cia402Drive:
         The torque is clipped to ``torque_limit`` and converted by
         :func:`joint_torque_to_permille`; it is sent only when :attr:`is_enabled`, else the
         target torque is 0. :attr:`commanded_torque_joint_Nm` is what the frame commands.
-        Calling this also starts a new cycle for the stale-TPDO check of :meth:`on_frame`.
 
         Raises:
             ValueError: non-finite torque; nothing is returned and the commanded torque is 0
@@ -990,8 +1135,6 @@ class Cia402Drive:
         self._last_controlword = controlword
         self._commanded_permille = permille
         self._commanded_torque_joint_Nm = commanded
-        self._tpdo1_this_cycle = 0
-        self._tpdo2_this_cycle = 0
         self.counters.cycles += 1
         return [can.Message(arbitration_id=self._ids["rpdo1"], is_extended_id=False,
                             data=encode_rpdo1(controlword, permille))]
@@ -1013,9 +1156,78 @@ class Cia402Drive:
 
     @property
     def sample_ready(self) -> bool:
-        """TPDO1 and TPDO2 both arrived since the last :meth:`reading` (the HAL may stop
-        waiting for this drive in the cycle)."""
-        return self._new_tpdo1 and self._new_tpdo2
+        """Every mapped TPDO (1, 2 and, with digital inputs, 3) answered the last SYNC (the HAL
+        may stop waiting for this drive in the cycle)."""
+        new = self._new
+        return new[1] and new[2] and (new[3] or not self.config.digital_inputs)
+
+    def sync_sent(self) -> None:
+        """The HAL has just sent a SYNC on this drive's bus (after taking every frame that
+        arrived before it): the TPDOs that follow answer it (module docstring, samples)."""
+        self._syncs += 1
+        for number in self._new:
+            self._late_expected[number] = self._syncs > 1 and not self._seen_since_sync[number]
+            self._seen_since_sync[number] = False
+            self._new[number] = False
+
+    def _tpdo_is_fresh(self, number: int) -> bool:
+        """Book a TPDO of ``number``; True when it is the sample of the last SYNC."""
+        self._seen_since_sync[number] = True
+        if self._late_expected[number]:  # the previous SYNC's late answer
+            self._late_expected[number] = False
+            self.counters.stale += 1
+            return False
+        if self._new[number] or not self._syncs:  # a second one for one SYNC, or none sent
+            self.counters.stale += 1
+            return False
+        self._new[number] = True
+        return True
+
+    @property
+    def digital_inputs(self) -> int | None:
+        """0x60FD digital inputs of the last fresh TPDO3 (None before one, or not mapped)."""
+        return self._digital_inputs
+
+    def pre_operational_frame(self) -> can.Message:
+        """NMT enter pre-operational for this node: it stops applying (and sending) PDOs."""
+        self._nmt_state = NmtState.PRE_OPERATIONAL
+        return nmt_frame(NMT_ENTER_PRE_OPERATIONAL, self.config.node_id)
+
+    def confirm_off(self, timeout_s: float = 0.1) -> str | None:
+        """By SDO: target torque 0x6071 = 0, controlword 0x6040 = disable voltage, then read the
+        statusword 0x6041 and 0x6071 back. Someone must feed this node's frames to
+        :meth:`on_frame` meanwhile (the HAL runs a notifier). Never raises.
+
+        Returns:
+            None when the drive reports itself out of OPERATION_ENABLED and quick stop with
+            target torque 0; else why it is not confirmed off (naming the drive).
+        """
+        self._goal = _Goal.DISABLED
+        self._enabled_reached = False
+        sdo = self._node.sdo
+        sdo.RESPONSE_TIMEOUT = timeout_s
+        sdo.MAX_RETRIES = 2
+        try:
+            sdo[0x6071].raw = 0
+            sdo[0x6040].raw = controlword_for(PowerCommand.DISABLE_VOLTAGE)
+            statusword = sdo[0x6041].raw
+            target = sdo[0x6071].raw
+        except SdoAbortedError as exc:
+            return f"{self.config.name}: torque off by SDO refused: {exc}"
+        except SdoCommunicationError as exc:
+            return f"{self.config.name}: no SDO answer while turning the torque off ({exc})"
+        except Exception as exc:  # noqa: BLE001 - a bus error must not stop the other drives
+            return f"{self.config.name}: torque off by SDO failed: {exc!r}"
+        finally:
+            sdo.MAX_RETRIES = 1
+        state = statusword_to_state(statusword)
+        self._statusword = statusword
+        self._update_state(state)
+        if state in (PowerState.OPERATION_ENABLED, PowerState.QUICK_STOP_ACTIVE,
+                     PowerState.UNKNOWN) or target != 0:
+            return (f"{self.config.name}: still {state.name} (statusword 0x{statusword:04X}), "
+                    f"target torque {target} per mille, after controlword 0x0000 by SDO")
+        return None
 
     def on_frame(self, msg: can.Message) -> bool:
         """Consume a frame if it is addressed to this node: TPDO1, TPDO2, EMCY, boot-up or
@@ -1037,8 +1249,8 @@ class Cia402Drive:
             return False
         can_id = msg.arbitration_id
         ids = self._ids
-        if can_id not in (ids["tpdo1"], ids["tpdo2"], ids["emcy"], ids["heartbeat"],
-                          ids["sdo_tx"]):
+        if can_id not in (ids["tpdo1"], ids["tpdo2"], ids["tpdo3"], ids["emcy"],
+                          ids["heartbeat"], ids["sdo_tx"]):
             return False
         if msg.is_remote_frame:
             self.counters.garbage += 1
@@ -1048,6 +1260,8 @@ class Cia402Drive:
             self._on_tpdo1(data)
         elif can_id == ids["tpdo2"]:
             self._on_tpdo2(data)
+        elif can_id == ids["tpdo3"]:
+            self._on_tpdo3(data)
         elif can_id == ids["emcy"]:
             self._on_emcy(data)
         elif can_id == ids["heartbeat"]:
@@ -1066,13 +1280,10 @@ class Cia402Drive:
             self.counters.garbage += 1
             return
         self.counters.tpdo1 += 1
-        self._tpdo1_this_cycle += 1
-        if self._tpdo1_this_cycle > 1:  # a late TPDO1 of an earlier SYNC was superseded
-            self.counters.stale += 1
-            self.counters.garbage += 1
+        if not self._tpdo_is_fresh(1):
+            return
         self._statusword = statusword
         self._position_counts = position_counts
-        self._new_tpdo1 = True
         self._update_state(statusword_to_state(statusword))
 
     def _update_state(self, state: PowerState) -> None:
@@ -1104,17 +1315,24 @@ class Cia402Drive:
             self.counters.garbage += 1
             return
         self.counters.tpdo2 += 1
-        self._tpdo2_this_cycle += 1
-        if self._tpdo2_this_cycle > 1:
-            self.counters.stale += 1
-            self.counters.garbage += 1
+        if not self._tpdo_is_fresh(2):
+            return
         self._velocity_units = velocity_units
         self._torque_permille = torque_permille
-        self._new_tpdo2 = True
         velocity = velocity_units_to_joint(self.config, velocity_units)
         if abs(velocity) > self.config.velocity_limit:
             self._latch_fault(f"{self.config.name}: joint velocity {velocity:.3g} rad/s beyond "
                               f"the limit {self.config.velocity_limit:.3g} rad/s")
+
+    def _on_tpdo3(self, data: bytes) -> None:
+        try:
+            inputs = decode_tpdo3(data)
+        except ValueError:
+            self.counters.garbage += 1
+            return
+        self.counters.tpdo3 += 1
+        if self._tpdo_is_fresh(3):
+            self._digital_inputs = inputs
 
     def _on_emcy(self, data: bytes) -> None:
         try:
@@ -1130,8 +1348,10 @@ class Cia402Drive:
             if self._latched_fault is not None and self._latched_by_emcy:
                 self._latched_fault = None
             return
+        hint = (" (the drive lost the HAL's heartbeat: the control loop stalled or the bus "
+                "failed)" if code == EMCY_HEARTBEAT else "")
         self._latch_fault(f"{self.config.name}: EMCY 0x{code:04X} {record.text} "
-                          f"(error register 0x{register:02X})", by_emcy=True)
+                          f"(error register 0x{register:02X}){hint}", by_emcy=True)
 
     def _on_heartbeat(self, msg: can.Message, data: bytes) -> None:
         if len(data) != 1:
@@ -1157,8 +1377,8 @@ class Cia402Drive:
         torque = (math.nan if self._torque_permille is None
                   else permille_to_joint_torque(config, self._torque_permille))
         fresh = self.sample_ready
-        self._new_tpdo1 = False
-        self._new_tpdo2 = False
+        for number in self._new:
+            self._new[number] = False
         return DriveReading(position_rad=position, velocity_rad_s=velocity, torque_Nm=torque,
                             statusword=self._statusword, state=self._state, fresh=fresh,
                             emcy=self._last_emcy, nmt_state=self._nmt_state)

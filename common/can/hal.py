@@ -18,6 +18,26 @@ library thread runs the cycle. Each cycle:
     ``bus_error_limit`` of them in a row is a HAL fault. Error frames are counted too, and
     ``bus_error_limit`` cycles in a row with error frames are a HAL fault.
 
+Heartbeat (the drives' watchdog): ``read`` also sends the HAL's CiA 301 heartbeat (0x700 +
+``[heartbeat] node_id``, state byte 0x05 operational) on every bus with CiA 402 drives, in
+the first cycle at least ``producer_period_ms`` after the last one (by the monotonic clock, as
+the reply deadline is, so its period does not stretch when the loop runs below its rate). It
+comes from the cycle itself, not from a thread, so a loop that hangs or a process that is
+killed stops it; each drive watches it (0x1016, written at configure) and after
+``consumer_time_ms`` without one disables itself (0x6007, :mod:`common.can.cia402`,
+"Watchdog").
+
+Torque off, confirmed on the bus, on every exit path (``deactivate``, ``cleanup``, a HAL fault;
+a signal or an exception in the loop end in the node's ``deactivate`` + ``cleanup``): every
+CiA 402 drive gets the RPDO "disable voltage, target torque 0" and a SYNC that applies it,
+twice (the second SYNC's TPDO1 shows the result), then target torque and controlword by SDO
+and the statusword read back by SDO; every MIT motor a zero-torque command, then "exit motor
+mode", and its reply must show zero torque. ``cleanup`` and a fault then put the CiA 402
+drives in NMT pre-operational (no RPDO applies any more), and the heartbeat stops with the
+loop. A drive that cannot be confirmed off is named: ``deactivate`` raises :class:`HalError`
+(and the HAL is in FAULT), ``cleanup`` and a fault log it as an error
+(:attr:`CanSlaveHal.unconfirmed_off` keeps the reasons).
+
 A drive in FAULT, an EMCY, a sensor status error or saturation is a HAL fault with the device
 named: torque goes off at once (every drive disabled). Unexpected or malformed frames are
 ignored and counted, never raised into the loop. A device absent at start-up is a
@@ -29,6 +49,7 @@ Before opening anything, the bus load of the description at the loop rate is che
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import time
@@ -41,9 +62,15 @@ import numpy as np
 from common import model as robot_model
 from common.can import ati, cia402, mit
 from common.can.busload import bus_loads, format_loads
-from common.can.hardware import DriveConfig, HardwareConfig, load_hardware
+from common.can.hardware import (
+    ALWAYS_HELD,
+    DeadmanInput,
+    DriveConfig,
+    HardwareConfig,
+    load_hardware,
+)
 from common.config import NodeConfig
-from common.hal import Hal, HalError, HalReading
+from common.hal import Hal, HalError, HalReading, LifecycleState
 
 logger = logging.getLogger(__name__)
 
@@ -60,14 +87,27 @@ def rotation_rpy(rpy) -> np.ndarray:
                      [-sp, cp * sr, cp * cr]])
 
 
-def _cia402_config(d: DriveConfig) -> cia402.DriveConfig:
+def _deadman_input(hw: HardwareConfig) -> DeadmanInput | None:
+    """The leader arm's dead-man switch input, if the file names one."""
+    if hw.leader is not None and isinstance(hw.leader.deadman, DeadmanInput):
+        return hw.leader.deadman
+    return None
+
+
+def _cia402_config(d: DriveConfig, hw: HardwareConfig, watchdog: bool) -> cia402.DriveConfig:
     rated = d.rated_torque
     if rated is None:
         raise HalError(f"{d.joint}: a CiA 402 drive needs rated_torque")
+    deadman = _deadman_input(hw)
+    hb = hw.heartbeat
     return cia402.DriveConfig(joint=d.joint, node_id=d.node_id, gear_ratio=d.gear_ratio,
                               rated_torque=rated, encoder_counts=d.encoder_counts,
                               torque_limit=d.torque_limit, velocity_limit=d.velocity_limit,
-                              direction=d.direction, zero_offset=d.zero_offset)
+                              direction=d.direction, zero_offset=d.zero_offset,
+                              heartbeat_producer_id=hb.node_id,
+                              heartbeat_consumer_ms=hb.consumer_time_ms if watchdog else 0,
+                              abort_connection_option=hb.abort_connection_option,
+                              digital_inputs=deadman is not None and deadman.joint == d.joint)
 
 
 def _mit_config(d: DriveConfig) -> mit.MitDriveConfig:
@@ -89,12 +129,17 @@ class CanSlaveHal(Hal):
             replies of a device before a HAL fault (counted while ACTIVE), the consecutive
             failed sends (or cycles with error frames, while ACTIVE) before a HAL fault.
         configure_timeout_s: how long each device has to answer at start-up (s).
+        drive_watchdog: configure the drives' heartbeat consumer (0x1016). Only a run that is
+            not in real time (lockstep simulation, where the loop may pause between cycles)
+            turns it off; the heartbeat is produced either way.
+        off_timeout_s: how long each SDO answer of the torque-off confirmation may take (s).
     """
 
     def __init__(self, node: NodeConfig, hardware: str | Path | HardwareConfig | None = None,
                  buses: dict[str, can.BusABC] | None = None,
                  reply_timeout_s: float | None = None, miss_limit: int | None = None,
-                 bus_error_limit: int | None = None, configure_timeout_s: float = 1.0):
+                 bus_error_limit: int | None = None, configure_timeout_s: float = 1.0,
+                 drive_watchdog: bool = True, off_timeout_s: float = 0.1):
         if hardware is None:
             raise HalError("--hal can needs --hardware FILE (e.g. sim/hardware/paper_2dof.toml)")
         self.hw = hardware if isinstance(hardware, HardwareConfig) else load_hardware(hardware)
@@ -129,6 +174,17 @@ class CanSlaveHal(Hal):
         self.bus_error_limit = (timing.bus_error_limit if bus_error_limit is None
                                 else bus_error_limit)
         self.configure_timeout_s = configure_timeout_s
+        self.drive_watchdog = drive_watchdog
+        self.off_timeout_s = off_timeout_s
+        hb = self.hw.heartbeat
+        self.heartbeat_period_s = hb.producer_period_ms * 1e-3
+        if self.heartbeat_period_s < self.period:
+            logger.warning("heartbeat producer_period_ms %g is shorter than the control period: "
+                           "a heartbeat every cycle", hb.producer_period_ms)
+        self.heartbeats_sent = 0
+        self._last_heartbeat = -math.inf  # monotonic s
+        self.unconfirmed_off: list[str] = []  # why drives were not confirmed off, last exit
+        self._turning_off = False
         self.buses: dict[str, can.BusABC] = {}
         self._opened: list[can.BusABC] = []
         self.drives: list = []
@@ -167,7 +223,8 @@ class CanSlaveHal(Hal):
             for d in self.drive_configs:
                 bus = self.buses[d.bus]
                 if d.protocol == "cia402":
-                    drive = cia402.Cia402Drive(_cia402_config(d), bus, networks[d.bus])
+                    drive = cia402.Cia402Drive(_cia402_config(d, self.hw, self.drive_watchdog),
+                                               bus, networks[d.bus])
                     if d.bus not in self._sync_buses:
                         self._sync_buses.append(d.bus)
                 else:
@@ -207,15 +264,102 @@ class CanSlaveHal(Hal):
                        + " did not reach OPERATION ENABLED within 1 s")
 
     def _on_deactivate(self) -> None:
-        for drive, bus in zip(self.drives, self._drive_buses, strict=True):
+        """Torque off, confirmed (module docstring). From ``deactivate`` (or ``cleanup`` of an
+        ACTIVE HAL) the drives stay NMT operational, so reading goes on; from a fault they go
+        pre-operational as well.
+
+        Raises:
+            HalError: a drive was not confirmed off (after entering FAULT; names the drive).
+        """
+        if self._turning_off:
+            return
+        faulted = self.state is LifecycleState.FAULT
+        failures = self._torque_off(pre_operational=faulted)
+        if failures and not faulted:
+            reason = "torque off NOT confirmed: " + "; ".join(failures)
+            self._turning_off = True  # fault() must not start the sequence again
             try:
+                self.fault(reason)
+            finally:
+                self._turning_off = False
+            raise HalError(f"CAN HAL: {reason}")
+
+    def _torque_off(self, pre_operational: bool) -> list[str]:
+        """Every drive torque-free, confirmed on the bus (module docstring). Returns why each
+        drive that could not be confirmed off was not (empty: all confirmed); never raises."""
+        if not self.drives:
+            return []
+        self._turning_off = True
+        failures: list[str] = []
+        try:
+            for drive in self.drives:
                 drive.disable()
-                for msg in drive.command_frames(0.0):
-                    self._send(bus, msg)
-            except (HalError, ValueError):
-                pass
+            zero = np.zeros(self.n)
+            # RPDO "disable voltage, 0" then the SYNC that applies it; the second round's TPDO1
+            # carries the state the first one left
+            for _ in range(2):
+                self._cycle_frames(zero)
+                self._sync_and_collect(max(self.reply_timeout_s, self.period))
+            with self._pumping():
+                for drive in self.drives:
+                    if isinstance(drive, cia402.Cia402Drive):
+                        problem = drive.confirm_off(self.off_timeout_s)
+                    else:
+                        problem = self._confirm_mit_off(drive)
+                    if problem:
+                        failures.append(problem)
+                if pre_operational:
+                    for drive, bus in zip(self.drives, self._drive_buses, strict=True):
+                        if isinstance(drive, cia402.Cia402Drive):
+                            self._send(bus, drive.pre_operational_frame())
+        except Exception as exc:  # noqa: BLE001 - report it as unconfirmed, never leave quietly
+            logger.exception("turning the torque off failed")
+            failures.append(f"torque-off sequence failed: {exc!r}")
+        finally:
+            self._turning_off = False
+        self.unconfirmed_off = failures
+        for problem in failures:
+            logger.error("CAN HAL: torque off NOT confirmed: %s", problem)
+        if not failures:
+            logger.info("CAN HAL: every drive confirmed torque-free%s",
+                        " (CiA 402 drives pre-operational)" if pre_operational else "")
+        return failures
+
+    def _confirm_mit_off(self, drive: mit.MitDrive) -> str | None:
+        """Zero torque, exit motor mode, and wait for the reply to show zero torque. (A
+        notifier feeds the replies meanwhile.)"""
+        try:
+            drive.disable()
+        except can.CanError as exc:
+            return f"{drive!r}: sending zero torque / exit motor mode failed: {exc}"
+        deadline = time.monotonic() + self.off_timeout_s
+        while time.monotonic() < deadline:
+            if drive.sample_ready:
+                torque = drive.reading().torque_Nm
+                # zero torque is sent as the code next to zero: one step of the encoding
+                step = 2.0 * 2.0 * drive.limits.t_max / 4095 * drive.config.gear_ratio
+                if math.isfinite(torque) and abs(torque) <= step:
+                    return None
+                return f"{drive!r}: still {torque:.3g} N m after exit motor mode"
+            time.sleep(0.001)
+        return f"{drive!r}: no reply to exit motor mode within {self.off_timeout_s:g} s"
+
+    @contextlib.contextmanager
+    def _pumping(self):
+        """Hand every frame of every bus to the devices while SDO transfers block."""
+        notifiers = []
+        find = getattr(can.Notifier, "find_instances", None)
+        for bus in self.buses.values():
+            if find is None or not find(bus):
+                notifiers.append(can.Notifier(bus, [self._dispatch], timeout=0.005))
+        try:
+            yield
+        finally:
+            for notifier in notifiers:
+                notifier.stop(timeout=1.0)
 
     def _on_cleanup(self) -> None:
+        self._torque_off(pre_operational=True)
         for drive in self.drives:
             close = getattr(drive, "close", None)
             if close is not None:
@@ -292,10 +436,27 @@ class CanSlaveHal(Hal):
         return None
 
     def _sync_and_collect(self, timeout_s: float) -> None:
-        """SYNC the drives, ask the sensor for its sample, and take the replies."""
+        """Take what arrived since the last cycle (late replies: they answer earlier SYNCs),
+        send the heartbeat when due, SYNC the drives, ask the sensor for its sample, and take
+        the replies."""
         self._cycle_error_frames = 0
+        for bus in self.buses.values():
+            msg = bus.recv(0.0)
+            while msg is not None:
+                self._dispatch(msg)
+                msg = bus.recv(0.0)
+        now = time.monotonic()
+        if now - self._last_heartbeat >= self.heartbeat_period_s and self._sync_buses:
+            self._last_heartbeat = now
+            for name in self._sync_buses:
+                self._send(self.buses[name], cia402.heartbeat_frame(
+                    self.hw.heartbeat.node_id, cia402.NmtState.OPERATIONAL))
+            self.heartbeats_sent += 1
         for name in self._sync_buses:
             self._send(self.buses[name], cia402.sync_frame())
+        for drive in self.drives:
+            if isinstance(drive, cia402.Cia402Drive):
+                drive.sync_sent()
         if self.sensor is not None:
             for msg in self.sensor.request_frames():
                 self._send(self.buses[self.hw.ft_sensor.bus], msg)
@@ -350,14 +511,21 @@ class CanSlaveHal(Hal):
     def _torque_on(self) -> bool:
         """Missed replies fault the HAL only while torque may be applied; before that they
         are counted (``missed_replies``) and the readings keep their last values."""
-        from common.hal import LifecycleState
-
         return self.state is LifecycleState.ACTIVE
+
+    def digital_inputs(self, joint: str) -> int | None:
+        """0x60FD of ``joint``'s drive as its last TPDO3 reported, or None: no TPDO3 yet, or
+        ``miss_limit`` cycles in a row without a fresh sample from it."""
+        i = self.model.joint_names.index(joint)
+        if self._misses.get(joint, 0) >= self.miss_limit:
+            return None
+        return getattr(self.drives[i], "digital_inputs", None) if self.drives else None
 
     def status_counters(self) -> dict:
         return super().status_counters() | {
             "missed_replies": self.missed_replies, "send_errors": self.send_errors,
-            "error_frames": self.error_frames, "unclaimed_frames": self.unclaimed_frames}
+            "error_frames": self.error_frames, "unclaimed_frames": self.unclaimed_frames,
+            "heartbeats_sent": self.heartbeats_sent}
 
 
 class CanMasterHal(Hal):
@@ -368,6 +536,12 @@ class CanMasterHal(Hal):
     gives the handle's position and velocity (forward kinematics of the leader arm, world
     task axes), ``write`` takes the force on the handle ``F_cm`` (clipped to
     ``force_limit`` per axis) and commands the joint torques ``J^T F_cm``.
+
+    ``read`` reports the operator's dead-man switch (``HalReading.deadman``) from the input the
+    ``[leader] deadman`` setting names: a bit of one leader drive's digital inputs 0x60FD (its
+    TPDO3), with its polarity; released whenever that drive's sample is missing for
+    ``miss_limit`` cycles. ``deadman = "always-held"`` reports it held, with a warning at
+    configure and at every activation.
     """
 
     def __init__(self, node: NodeConfig, hardware: str | Path | HardwareConfig | None = None,
@@ -387,12 +561,28 @@ class CanMasterHal(Hal):
         super().__init__(n=len(self.axes),
                          torque_limit=np.full(len(self.axes), hw.leader.force_limit))
         self._J_task = np.zeros((self.n, self.model.nv))
+        self.deadman = hw.leader.deadman
+
+    def _warn_always_held(self) -> None:
+        if self.deadman == ALWAYS_HELD:
+            logger.warning("leader arm: [leader] deadman = \"always-held\": no dead-man switch; "
+                           "the operator is taken as holding it at every sample")
 
     def _on_configure(self) -> None:
+        self._warn_always_held()
         self.joints.configure()
 
     def _on_activate(self) -> None:
+        self._warn_always_held()
         self.joints.activate()
+
+    def _deadman_held(self) -> bool:
+        if self.deadman == ALWAYS_HELD:
+            return True
+        inputs = self.joints.digital_inputs(self.deadman.joint)
+        if inputs is None:
+            return False
+        return bool(inputs >> self.deadman.bit & 1) == self.deadman.active_high
 
     def _on_deactivate(self) -> None:
         from common.hal import LifecycleState
@@ -419,7 +609,7 @@ class CanMasterHal(Hal):
             x, xd = pos[self.axes], xd_world[self.axes]
         return HalReading(t_ns=t_ns, t_sample_ns=r.t_sample_ns, q=x, v=xd,
                           wrench_sensor=np.zeros(6), state=self.state,
-                          fault_reason=self.fault_reason)
+                          fault_reason=self.fault_reason, deadman=self._deadman_held())
 
     def _write(self, t_ns: int, tau: np.ndarray) -> None:
         self.joints.write(t_ns, self._J_task.T @ tau)

@@ -24,6 +24,19 @@ A TOML file describes the buses, one drive per joint and the force/torque sensor
     [leader]                     # only for a master built as a leader arm from CAN drives
     robot = "paper_2dof"         # the leader arm's model (name or URDF path)
     force_limit = 10.0           # largest force on the operator's hand, per axis (N)
+    # the operator's dead-man switch (required): a bit of a CiA 402 drive's digital inputs
+    # 0x60FD (16..31 are manufacturer-specific inputs), mapped into that drive's TPDO3
+    deadman = { joint = "joint1", bit = 16, polarity = "active-high" }
+    # or, knowingly, no switch at all (a warning at configure and at every start):
+    # deadman = "always-held"
+
+    [heartbeat]                  # optional: the drive-side watchdog of the HAL (CiA 301/402)
+    node_id = 127                # the HAL's node id: it produces heartbeats on 0x700 + node_id
+    producer_period_ms = 10.0    # a heartbeat every this many ms of control cycles
+    consumer_time_ms = 50        # each CiA 402 drive's 0x1016 time: no heartbeat for this long
+                                 # and the drive disables itself (0x6007, below)
+    abort_connection_option = 2  # 0x6007 on a lost heartbeat: 2 disable voltage (default),
+                                 # 1 fault, 3 quick stop (0, no action, is refused)
 
     [timing]                     # optional
     reply_timeout_ms = 0.6       # how long each cycle waits for the replies (ms)
@@ -48,6 +61,9 @@ The CAN identifiers each device uses on its bus (for the collision check and the
 - CiA 402 node ``n``: NMT 0x000 and SYNC 0x080 (shared, once per bus), EMCY 0x080+n,
   TPDO1 0x180+n (statusword + position), TPDO2 0x280+n (velocity), RPDO1 0x200+n
   (controlword + target torque), SDO 0x580+n / 0x600+n, heartbeat 0x700+n.
+  The drive named by ``[leader] deadman`` also sends TPDO3 0x380+n (digital inputs 0x60FD).
+- The HAL itself, on every bus with a CiA 402 drive: its heartbeat 0x700 + ``[heartbeat]
+  node_id``.
 - MIT motor ``n``: commands on ``n``; replies on the host id 0x000 (motor id in byte 0).
 - ATI sensor with 7-bit base id ``b``: requests and responses on ``(b << 4) | opcode``, i.e.
   ``0x10 b`` .. ``0x10 b + 0x0F`` (base 0x20 uses 0x200-0x20F: keep it off a CiA 402 bus, whose
@@ -67,6 +83,11 @@ __all__ = [
     "DriveConfig",
     "FtSensorConfig",
     "HardwareConfig",
+    "TimingConfig",
+    "HeartbeatConfig",
+    "LeaderConfig",
+    "DeadmanInput",
+    "ALWAYS_HELD",
     "load_hardware",
     "parse_hardware",
     "device_ids",
@@ -147,12 +168,40 @@ class TimingConfig:
     bus_error_limit: int = 10  # failed sends (or cycles with error frames) in a row: fault
 
 
+ALWAYS_HELD = "always-held"  # [leader] deadman: no switch; the operator is taken as holding it
+
+# 0x6007 abort connection option codes (CiA 402) a hardware file may choose
+ABORT_CONNECTION_OPTIONS = {1: "fault signal", 2: "disable voltage", 3: "quick stop"}
+
+
+@dataclass(frozen=True)
+class HeartbeatConfig:
+    """The drive-side watchdog: the HAL produces a CiA 301 heartbeat from its control cycle,
+    and every CiA 402 drive consumes it (0x1016) and, when it stops, takes the abort connection
+    option (0x6007)."""
+
+    node_id: int = 127  # the HAL's node id: heartbeat frames on 0x700 + node_id
+    producer_period_ms: float = 10.0  # a heartbeat every this many ms of control cycles
+    consumer_time_ms: int = 50  # 0x1016 consumer heartbeat time on each drive (ms)
+    abort_connection_option: int = 2  # 0x6007: 2 = disable voltage (power stage off at once)
+
+
+@dataclass(frozen=True)
+class DeadmanInput:
+    """The dead-man switch of a leader arm: one bit of a CiA 402 drive's digital inputs."""
+
+    joint: str  # the leader joint whose CiA 402 drive reads the switch
+    bit: int  # bit of 0x60FD digital inputs, 0..31 (16..31 manufacturer-specific)
+    active_high: bool  # True: the bit is 1 while a person holds the switch
+
+
 @dataclass(frozen=True)
 class LeaderConfig:
     """A master built as a leader arm from CAN drives (``python -m master --hal can``)."""
 
     robot: str  # the leader arm's model: a shipped robot name or a URDF path
     force_limit: float  # largest force the handle may push on the operator, per axis (N)
+    deadman: DeadmanInput | str  # the switch's input, or ALWAYS_HELD (explicitly no switch)
 
 
 @dataclass(frozen=True)
@@ -163,6 +212,7 @@ class HardwareConfig:
     ft_sensor: FtSensorConfig | None
     timing: TimingConfig = TimingConfig()
     leader: LeaderConfig | None = None
+    heartbeat: HeartbeatConfig = HeartbeatConfig()
 
 
 def _fail(source: str, key: str, problem: str, fix: str) -> HardwareConfigError:
@@ -219,14 +269,17 @@ class _Table:
                         f"remove it or use one of: {known}")
 
 
-def device_ids(drive_or_sensor: DriveConfig | FtSensorConfig) -> set[int]:
-    """The CAN identifiers a device transmits or listens on (module docstring)."""
+def device_ids(drive_or_sensor: DriveConfig | FtSensorConfig,
+               digital_inputs: bool = False) -> set[int]:
+    """The CAN identifiers a device transmits or listens on (module docstring);
+    ``digital_inputs``: a CiA 402 drive that also sends TPDO3 (0x60FD)."""
     if isinstance(drive_or_sensor, FtSensorConfig):
         b = drive_or_sensor.base_id << 4
         return set(range(b, b + 0x10))
     n = drive_or_sensor.node_id
     if drive_or_sensor.protocol == "cia402":
-        return {0x080 + n, 0x180 + n, 0x280 + n, 0x200 + n, 0x580 + n, 0x600 + n, 0x700 + n}
+        ids = {0x080 + n, 0x180 + n, 0x280 + n, 0x200 + n, 0x580 + n, 0x600 + n, 0x700 + n}
+        return ids | {0x380 + n} if digital_inputs else ids
     return {n}
 
 
@@ -328,6 +381,30 @@ def parse_hardware(data: dict, source: str = "<hardware>") -> HardwareConfig:
         t.done()
     else:
         top.used.add("timing")
+    heartbeat = HeartbeatConfig()
+    if "heartbeat" in data:
+        t = _Table(source, "heartbeat", top.get("heartbeat", dict))
+        producer = t.get("producer_period_ms", float, default=10.0,
+                         check=lambda v: 0 < v <= 1000, fix="ms, e.g. 10")
+        heartbeat = HeartbeatConfig(
+            node_id=t.get("node_id", int, default=127, check=lambda n: 1 <= n <= 127,
+                          fix="the HAL's own CANopen node id, 1..127, unused by the drives"),
+            producer_period_ms=producer,
+            consumer_time_ms=t.get(
+                "consumer_time_ms", int, default=50,
+                check=lambda v: 2 * producer <= v <= 65535,
+                fix=f"ms, at least twice producer_period_ms ({2 * producer:g}) so that one "
+                    "late heartbeat is not a lost one, at most 65535 (0x1016 holds 16 bits)"),
+            abort_connection_option=t.get(
+                "abort_connection_option", int, default=2,
+                check=lambda v: v in ABORT_CONNECTION_OPTIONS,
+                fix="0x6007 code: " + ", ".join(f"{k} {v}" for k, v in
+                                                 ABORT_CONNECTION_OPTIONS.items())
+                    + " (0, no action, would leave a drive powered with its controller gone)"),
+        )
+        t.done()
+    else:
+        top.used.add("heartbeat")
     leader = None
     if "leader" in data:
         t = _Table(source, "leader", top.get("leader", dict))
@@ -335,6 +412,7 @@ def parse_hardware(data: dict, source: str = "<hardware>") -> HardwareConfig:
             robot=t.get("robot", str, fix="the leader arm's robot name or URDF path"),
             force_limit=t.get("force_limit", float, check=lambda v: v > 0,
                               fix="N at the handle, > 0"),
+            deadman=_deadman(source, t, drives),
         )
         t.done()
     else:
@@ -343,11 +421,17 @@ def parse_hardware(data: dict, source: str = "<hardware>") -> HardwareConfig:
 
     # two devices answering on one identifier of the same bus
     owners: dict[tuple[str, int], str] = {}
+    deadman_joint = (leader.deadman.joint if leader is not None
+                     and isinstance(leader.deadman, DeadmanInput) else None)
+    for d in drives:  # the HAL's heartbeat, on each bus with CiA 402 drives
+        if d.protocol == "cia402":
+            owners[(d.bus, 0x700 + heartbeat.node_id)] = "the HAL's heartbeat ([heartbeat] node_id)"
     devices = [(f"drives[{i}] ({d.joint})", d) for i, d in enumerate(drives)]
     if sensor is not None:
         devices.append(("ft_sensor", sensor))
     for label, dev in devices:
-        for can_id in device_ids(dev):
+        digital_inputs = isinstance(dev, DriveConfig) and dev.joint == deadman_joint
+        for can_id in device_ids(dev, digital_inputs):
             key = (dev.bus, can_id)
             if key in owners:
                 raise _fail(source, label, f"CAN id 0x{can_id:03X} on bus {dev.bus!r} is "
@@ -356,7 +440,35 @@ def parse_hardware(data: dict, source: str = "<hardware>") -> HardwareConfig:
                             "separate buses")
             owners[key] = label
     return HardwareConfig(source=source, buses=buses, drives=tuple(drives), ft_sensor=sensor,
-                          timing=timing, leader=leader)
+                          timing=timing, leader=leader, heartbeat=heartbeat)
+
+
+_DEADMAN_FIX = ('name the dead-man switch\'s input, e.g. deadman = { joint = "joint1", bit = 16, '
+                'polarity = "active-high" } (a bit of that CiA 402 drive\'s digital inputs '
+                '0x60FD), or write deadman = "always-held" to run knowingly without a switch '
+                '(warned at configure and at every start)')
+
+
+def _deadman(source: str, leader: _Table, drives: list[DriveConfig]) -> DeadmanInput | str:
+    """``[leader] deadman``: a digital input of one of the leader's CiA 402 drives, or the
+    explicit ALWAYS_HELD. Missing is an error: a leader arm never assumes a switch is held."""
+    value = leader.get("deadman", (str, dict), fix=_DEADMAN_FIX)
+    key = leader.key("deadman")
+    if isinstance(value, str):
+        if value != ALWAYS_HELD:
+            raise _fail(source, key, f"impossible value {value!r}", _DEADMAN_FIX)
+        return ALWAYS_HELD
+    t = _Table(source, key, value)
+    cia402_joints = [d.joint for d in drives if d.protocol == "cia402"]
+    joint = t.get("joint", str, check=lambda j: j in cia402_joints,
+                  fix="the joint of a CiA 402 drive of this file: "
+                      + (", ".join(cia402_joints) or "none declared"))
+    bit = t.get("bit", int, check=lambda b: 0 <= b <= 31,
+                fix="a bit of 0x60FD digital inputs, 0..31 (16..31 manufacturer-specific)")
+    polarity = t.get("polarity", str, check=lambda p: p in ("active-high", "active-low"),
+                     fix='"active-high" (bit 1 while held) or "active-low" (bit 0 while held)')
+    t.done()
+    return DeadmanInput(joint=joint, bit=bit, active_high=polarity == "active-high")
 
 
 def load_hardware(path: str | Path) -> HardwareConfig:

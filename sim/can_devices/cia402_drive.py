@@ -6,8 +6,18 @@ in :mod:`common.can.cia402` (or any CANopen master) sees only frames.
 - **NMT** (0x000): start, stop, enter pre-operational, reset node, reset communication. A reset
   sends the boot-up message (0x700+n, [0x00]) and comes up PRE-OPERATIONAL; reset communication
   restores the communication objects 0x1000..0x1FFF to their factory values (every PDO
-  disabled), reset node restores all objects. Leaving OPERATIONAL with the power stage on
-  disables voltage (abort connection option "disable voltage").
+  disabled, no heartbeat watched), reset node restores all objects and the power stage
+  (SWITCH_ON_DISABLED). PRE-OPERATIONAL stops the PDOs but, as CiA 402 has it, does not touch
+  the power stage (the drive keeps its state and its last target until a controlword by SDO
+  changes them); entering STOPPED is an "abort connection" event: the 0x6007 action.
+- **Heartbeat consumer** (CiA 301, 0x1016:01 = producer node id << 16 | time in ms): watching
+  starts at the first heartbeat (0x700 + producer id) after the entry is written; when none
+  comes for the time, the drive sends EMCY 0x8130 (error register: communication), takes the
+  abort connection option 0x6007 (1 fault, 2 disable voltage, 3 quick stop; CiA 402 default
+  1) at once, without waiting for a SYNC, and, by the communication error behaviour 0x1029's
+  default, goes from OPERATIONAL to PRE-OPERATIONAL. It watches again from the next heartbeat.
+  The timers run on the drive's own clock (``clock``), checked by :meth:`process` and
+  :meth:`check_timers`.
 - **SDO server** (0x600+n -> 0x580+n) from canopen's :class:`canopen.LocalNode` over
   :func:`common.can.cia402.cia402_object_dictionary`, with the device's own checks on writes:
   supported mode (0 or 10), rated torque > 0, PDO COB-ID changes only while the PDO is
@@ -20,10 +30,18 @@ in :mod:`common.can.cia402` (or any CANopen master) sees only frames.
 - **SYNC** (0x080, the COB-ID in 0x1005): apply the pending RPDOs, sample the plant, send the
   due TPDOs, take one step of the power state machine on the controlword, then hold the motor
   torque (target torque 0x6071 clipped to max torque 0x6072, in OPERATION_ENABLED and CST mode
-  only, else 0) on the plant until the next SYNC.
+  only, else 0) on the plant until the next SYNC. A controlword or target torque written by
+  SDO takes effect at once (the drive's own cycle), not at a SYNC.
+- **Digital inputs** 0x60FD (mappable, e.g. into TPDO3): :attr:`EmulatedCia402Drive.digital_inputs`
+  (a leader arm's dead-man switch is one of its bits).
 - **EMCY** (0x080+n) on an injected fault (:meth:`EmulatedCia402Drive.inject_fault`), and the
-  error reset EMCY (code 0x0000) when a fault reset clears it. Heartbeat is not produced
-  (0x1017 is absent, so writing it is refused).
+  error reset EMCY (code 0x0000) when a fault reset clears it; EMCY 0x8130 on a lost heartbeat.
+  Heartbeat is not produced (0x1017 is absent, so writing it is refused).
+
+Test knobs, each a behaviour real drives show: ``sdo_deaf_after_boot`` drops that many SDO
+requests after each boot-up (a drive still starting its application), ``mode_switch_reads``
+keeps 0x6061 at the old mode for that many reads after a 0x6060 write (a drive switching modes
+in its own time).
 
 The plant is anything with :class:`PlantJoint`'s two methods, at the motor shaft; the test
 plant :class:`InertiaViscousJoint` integrates a rotor exactly over each SYNC period.
@@ -38,6 +56,8 @@ import logging
 import math
 import queue
 import threading
+import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -46,8 +66,12 @@ import canopen
 from canopen.sdo import SdoAbortedError
 
 from common.can.cia402 import (
+    ABORT_DISABLE_VOLTAGE,
+    ABORT_FAULT,
+    ABORT_QUICK_STOP,
     DEVICE_PROFILE_402,
     EMCY_BASE,
+    EMCY_HEARTBEAT,
     MODE_CYCLIC_SYNC_TORQUE,
     NMT_COB_ID,
     NMT_ENTER_PRE_OPERATIONAL,
@@ -153,6 +177,9 @@ class EmulatorCounters:
     nmt_commands: int = 0  # addressed to this node
     emcys: int = 0  # EMCY sent
     garbage: int = 0  # frames for this device dropped as malformed
+    heartbeats: int = 0  # heartbeats received from the watched producer
+    heartbeat_losses: int = 0  # heartbeat consumer events (0x6007 action taken)
+    sdo_dropped: int = 0  # SDO requests ignored right after a boot-up (test knob)
 
 
 def device_transition(state: PowerState, command: PowerCommand, fault_reset_edge: bool,
@@ -241,8 +268,10 @@ def _error_register_for(code: int) -> int:
 
 # application objects whose writes the device checks (_check_write)
 _CHECKED_ON_WRITE = frozenset({0x6060, 0x6076})
+# objects that, written by SDO, the drive acts on at once (not at the next SYNC)
+_ACTED_ON_AT_ONCE = frozenset({0x6040, 0x6071})
 # objects whose value is the drive's present state, not what is stored (sub-index 0)
-_LIVE_OBJECTS = frozenset({0x1001, 0x603F, 0x6041, 0x6061, 0x6064, 0x606C, 0x6077})
+_LIVE_OBJECTS = frozenset({0x1001, 0x603F, 0x6041, 0x6061, 0x6064, 0x606C, 0x6077, 0x60FD})
 
 
 def _wrap_int32(value: float) -> int:
@@ -261,7 +290,9 @@ class EmulatedCia402Drive(ThreadedEmulator):
                  encoder_counts: int = 4096, velocity_units_per_rps: float | None = None,
                  rated_torque_mNm: int = 0,
                  device_type: int = 0x0002_0000 | DEVICE_PROFILE_402,
-                 supported_modes: int = SUPPORTED_MODE_CST_BIT):
+                 supported_modes: int = SUPPORTED_MODE_CST_BIT,
+                 clock: Callable[[], float] = time.monotonic, sdo_deaf_after_boot: int = 0,
+                 mode_switch_reads: int = 0):
         if not 1 <= node_id <= 127:
             raise ValueError(f"node_id must be 1..127, got {node_id!r}")
         self.node_id = node_id
@@ -284,6 +315,7 @@ class EmulatedCia402Drive(ThreadedEmulator):
         self._power = PowerState.NOT_READY_TO_SWITCH_ON
         self._nmt = NmtState.INITIALISING
         self._mode = 0  # modes of operation display 0x6061
+        self._mode_before = 0  # 0x6061 while a mode switch is under way (mode_switch_reads)
         self._previous_controlword = 0
         self._error_code = 0  # 0x603F
         self._error_register = 0  # 0x1001
@@ -299,6 +331,15 @@ class EmulatedCia402Drive(ThreadedEmulator):
         self._velocity_units = 0
         self._torque_actual_permille = 0
         self.applied_motor_torque_Nm = 0.0  # what the plant was last told, N m
+        self.digital_inputs = 0  # 0x60FD, as the drive's input terminals read now
+        self._clock = clock
+        self._heartbeat_seen_at: float | None = None  # drive clock, s; None: not watching
+        self._controlword_written = False  # by SDO, since the last look
+        self.sdo_deaf_after_boot = sdo_deaf_after_boot
+        self._sdo_to_drop = 0
+        self.mode_switch_reads = mode_switch_reads
+        self._mode_reads_left = 0
+        self.events: list[tuple[float, str]] = []  # (drive clock, what): watchdog actions
         self._sample_plant()
         self._boot(application=True)
 
@@ -343,20 +384,38 @@ class EmulatedCia402Drive(ThreadedEmulator):
         with self._lock:
             return (can_id in (NMT_COB_ID, SDO_RX_BASE + self.node_id)
                     or can_id == self._raw(0x1005) & 0x7FF
+                    or can_id == self._watched_heartbeat_id()
                     or self._rpdo_number(can_id) is not None)
+
+    def check_timers(self) -> None:
+        """Run the heartbeat consumer's timer now (a host calls it when its buses are quiet:
+        a dead producer sends nothing that would run it)."""
+        with self._lock:
+            self._check_heartbeat()
+
+    def next_timer_s(self) -> float | None:
+        """Seconds until the heartbeat consumer would expire (None: not watching)."""
+        with self._lock:
+            if self._heartbeat_seen_at is None:
+                return None
+            time_ms = self._raw(0x1016, 1) & 0xFFFF
+            return max(0.0, self._heartbeat_seen_at + time_ms * 1e-3 - self._clock())
 
     def process(self, timeout: float = 0.0) -> int:
         """Handle injected faults and every frame waiting on the bus, waiting up to ``timeout``
         (s) for the first one. Returns the number of frames handled."""
         with self._lock:
             self._apply_injections()
+            self._check_heartbeat()
             handled = 0
             msg = self._bus.recv(timeout)
             while msg is not None:
+                self._check_heartbeat()  # a frame late in the queue does not rescue it
                 self._dispatch(msg)
                 handled += 1
                 msg = self._bus.recv(0.0)
             self._apply_injections()
+            self._check_heartbeat()
             return handled
 
     # -- frames ------------------------------------------------------------------------------
@@ -375,6 +434,8 @@ class EmulatedCia402Drive(ThreadedEmulator):
             self._on_sync(data)
         elif can_id == SDO_RX_BASE + self.node_id:
             self._on_sdo(msg, data)
+        elif can_id == self._watched_heartbeat_id():
+            self._on_heartbeat(data)
         else:
             number = self._rpdo_number(can_id)
             if number is not None:
@@ -396,11 +457,13 @@ class EmulatedCia402Drive(ThreadedEmulator):
             if self._nmt in (NmtState.PRE_OPERATIONAL, NmtState.STOPPED):
                 self._nmt = NmtState.OPERATIONAL
         elif command == NMT_STOP:
-            self._leave_operational()
+            self._pending_rpdos.clear()
+            self._abort_connection("NMT stopped")
             self._nmt = NmtState.STOPPED
         elif command == NMT_ENTER_PRE_OPERATIONAL:
-            self._leave_operational()
-            self._nmt = NmtState.PRE_OPERATIONAL
+            self._pending_rpdos.clear()  # no PDOs any more; the power stage is left as it is
+            if self._nmt in (NmtState.OPERATIONAL, NmtState.STOPPED):
+                self._nmt = NmtState.PRE_OPERATIONAL
         elif command == NMT_RESET_NODE:
             self._boot(application=True)
         elif command == NMT_RESET_COMMUNICATION:
@@ -413,6 +476,60 @@ class EmulatedCia402Drive(ThreadedEmulator):
         if self._power in (PowerState.READY_TO_SWITCH_ON, PowerState.SWITCHED_ON,
                            PowerState.OPERATION_ENABLED, PowerState.QUICK_STOP_ACTIVE):
             self._power = PowerState.SWITCH_ON_DISABLED
+
+    # -- heartbeat consumer and abort connection ----------------------------------------------
+
+    def _watched_heartbeat_id(self) -> int | None:
+        entry = self._raw(0x1016, 1)
+        if not entry & 0xFFFF:
+            return None
+        producer = (entry >> 16) & 0xFF
+        return NMT_ERROR_CONTROL_BASE + producer if 1 <= producer <= 127 else None
+
+    def _on_heartbeat(self, data: bytes) -> None:
+        if len(data) != 1:
+            self.counters.garbage += 1
+            return
+        self.counters.heartbeats += 1
+        self._heartbeat_seen_at = self._clock()
+
+    def _check_heartbeat(self) -> None:
+        if self._heartbeat_seen_at is None:
+            return
+        time_ms = self._raw(0x1016, 1) & 0xFFFF
+        if not time_ms:
+            self._heartbeat_seen_at = None
+            return
+        if self._clock() - self._heartbeat_seen_at <= time_ms * 1e-3:
+            return
+        self._heartbeat_seen_at = None  # watching again from the next heartbeat
+        self.counters.heartbeat_losses += 1
+        logger.info("emulated drive node %d: heartbeat lost (%d ms)", self.node_id, time_ms)
+        self._error_register |= 0x11  # generic + communication
+        self._emcy(EMCY_HEARTBEAT, self._error_register, b"")
+        self._abort_connection("heartbeat lost")
+        if self._nmt is NmtState.OPERATIONAL:  # 0x1029:01 = 0 (default): to pre-operational
+            self._pending_rpdos.clear()
+            self._nmt = NmtState.PRE_OPERATIONAL
+
+    def _abort_connection(self, why: str) -> None:
+        """The 0x6007 action (CiA 402) on an abort connection event, at once."""
+        option = self._raw(0x6007)
+        before = self._power
+        if option == ABORT_FAULT:
+            if before not in (PowerState.FAULT, PowerState.FAULT_REACTION_ACTIVE):
+                self._power = PowerState.FAULT  # fault reaction: torque off (here at once)
+                self._error_code = EMCY_HEARTBEAT
+        elif option == ABORT_DISABLE_VOLTAGE:
+            self._leave_operational()
+        elif option == ABORT_QUICK_STOP:
+            if before is PowerState.OPERATION_ENABLED:
+                self._power = PowerState.QUICK_STOP_ACTIVE  # no torque in QSA here, as in 402
+            elif before in (PowerState.READY_TO_SWITCH_ON, PowerState.SWITCHED_ON):
+                self._power = PowerState.SWITCH_ON_DISABLED
+        self.events.append((self._clock(), f"{why}: 0x6007 = {option}, "
+                            f"{before.name} -> {self._power.name}"))
+        self._hold_torque()
 
     def _boot(self, application: bool) -> None:
         """Reset (communication, or the whole node), send boot-up, enter PRE-OPERATIONAL."""
@@ -431,9 +548,13 @@ class EmulatedCia402Drive(ThreadedEmulator):
         else:
             for index in [i for i in store if 0x1000 <= i <= 0x1FFF]:
                 del store[index]
+        self._heartbeat_seen_at = None
+        self._sdo_to_drop = self.sdo_deaf_after_boot
         self._nmt = NmtState.INITIALISING
         self._send(NMT_ERROR_CONTROL_BASE + self.node_id, bytes([NmtState.INITIALISING.value]))
         self._nmt = NmtState.PRE_OPERATIONAL
+        self._invalidate()
+        self._hold_torque()
 
     def _on_sdo(self, msg: can.Message, data: bytes) -> None:
         if self._nmt not in (NmtState.PRE_OPERATIONAL, NmtState.OPERATIONAL):
@@ -441,11 +562,22 @@ class EmulatedCia402Drive(ThreadedEmulator):
         if len(data) != SDO_LENGTH:
             self.counters.garbage += 1
             return
+        if self._sdo_to_drop > 0:
+            self._sdo_to_drop -= 1
+            self.counters.sdo_dropped += 1
+            return
         self.counters.sdo_requests += 1
+        # an expedited or segmented download initiate (ccs 1) of the controlword or the target
+        self._controlword_written = (data[0] & 0xE0 == 0x20
+                                     and data[1] | data[2] << 8 in _ACTED_ON_AT_ONCE)
         try:
             self._network.notify(msg.arbitration_id, bytearray(data), msg.timestamp)
         except Exception:  # canopen's server raised past its own abort handling
             logger.exception("emulated drive node %d: SDO request %s", self.node_id, data.hex())
+        if self._controlword_written:  # by SDO: the drive's cycle acts on it now
+            self._controlword_written = False
+            self._step_power_state()
+            self._hold_torque()
 
     def _rpdo_number(self, can_id: int) -> int | None:
         if self._rpdo_by_cob_id is None:
@@ -496,6 +628,7 @@ class EmulatedCia402Drive(ThreadedEmulator):
         for number in sorted(self._pending_rpdos):
             self._apply_rpdo(self._pending_rpdos[number])
         self._pending_rpdos.clear()
+        self._controlword_written = False
         self._sample_plant()
         if self._nmt is NmtState.OPERATIONAL:
             self._send_tpdos()
@@ -639,7 +772,12 @@ class EmulatedCia402Drive(ThreadedEmulator):
         if index == 0x6077:
             return self._torque_actual_permille
         if index == 0x6061:
+            if od is not None and self._mode_reads_left > 0:  # an SDO read while switching
+                self._mode_reads_left -= 1
+                return self._mode_before
             return self._mode
+        if index == 0x60FD:
+            return self.digital_inputs
         return self._error_code if index == 0x603F else self._error_register
 
     def _on_sdo_write(self, index: int, subindex: int, od, data: bytes) -> None:
@@ -659,9 +797,14 @@ class EmulatedCia402Drive(ThreadedEmulator):
         if index == 0x6060:
             if value not in (0, MODE_CYCLIC_SYNC_TORQUE):
                 raise SdoAbortedError(ABORT_INVALID_VALUE)
+            if value != self._mode:
+                self._mode_before, self._mode_reads_left = self._mode, self.mode_switch_reads
             self._mode = value
         elif index == 0x6076 and value <= 0:
             raise SdoAbortedError(ABORT_VALUE_TOO_LOW)
+        elif index == 0x6007 and value not in (0, ABORT_FAULT, ABORT_DISABLE_VOLTAGE,
+                                               ABORT_QUICK_STOP):
+            raise SdoAbortedError(ABORT_INVALID_VALUE)
         elif 0x1400 <= index < 0x1400 + PDO_COUNT or 0x1800 <= index < 0x1800 + PDO_COUNT:
             self._check_pdo_communication(index, subindex, value, receive=index < 0x1800)
         elif 0x1600 <= index < 0x1600 + PDO_COUNT or 0x1A00 <= index < 0x1A00 + PDO_COUNT:

@@ -18,7 +18,12 @@ the physics is deterministic:
   state at SYNC k+1 is the state at SYNC k moved one period by the torques applied at SYNC k;
 - on a robot with MIT motors only, the plant advances when a motor gets its second command
   since the last step (once per cycle, since the HAL commands each motor once per cycle);
-- the F/T sensor answers with the plant's sensor wrench (filtered contact force, bias, noise).
+- the F/T sensor answers with the plant's sensor wrench (filtered contact force, bias, noise);
+- on a leader arm (``[leader] deadman`` names a drive's digital input), that drive's 0x60FD
+  bit reads the operator's dead-man switch as the ``deadman`` schedule says (held, released,
+  or changes at given times: :func:`parse_deadman_schedule`);
+- the drives' heartbeat consumers run on this host's clock, also while every bus is quiet (a
+  dead HAL sends nothing that would wake them).
 
 Run in-process (``start_thread``) over python-can ``virtual``, or as its own process:
 ``python -m sim can-devices --hardware FILE`` (use ``udp_multicast`` buses only inside a
@@ -36,7 +41,7 @@ import time
 import can
 import numpy as np
 
-from common.can.hardware import DriveConfig, HardwareConfig
+from common.can.hardware import DeadmanInput, DriveConfig, HardwareConfig
 from common.recording import Recorder
 from sim.can_devices.ati_sensor import AtiSensorEmulator
 from sim.can_devices.cia402_drive import EmulatedCia402Drive
@@ -45,7 +50,7 @@ from sim.plant import SlavePlant
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["CanDeviceHost", "virtual_bus_pair"]
+__all__ = ["CanDeviceHost", "virtual_bus_pair", "parse_deadman_schedule"]
 
 SYNC_ID = 0x080
 
@@ -100,6 +105,30 @@ def virtual_bus_pair(hw: HardwareConfig, tag: str) -> tuple[dict[str, can.BusABC
     return side(), side()
 
 
+def parse_deadman_schedule(text: str) -> tuple[tuple[float, bool], ...]:
+    """``held``, ``released``, or changes in time: ``held,released@2.5,held@4`` (seconds after
+    the host starts serving; the first entry may omit ``@0``).
+
+    Raises:
+        ValueError: anything else (the message says the format).
+    """
+    schedule = []
+    for i, item in enumerate(text.split(",")):
+        state, _, at = item.strip().partition("@")
+        if state not in ("held", "released"):
+            raise ValueError(f"dead-man schedule {text!r}: {state!r} is neither held nor "
+                             "released (write e.g. held,released@2.5,held@4)")
+        try:
+            t = float(at) if at else (0.0 if i == 0 else float("nan"))
+        except ValueError:
+            t = float("nan")
+        if not (t >= 0.0 and (not schedule or t >= schedule[-1][0])):
+            raise ValueError(f"dead-man schedule {text!r}: entry {item!r} needs a time in s, "
+                             "not before the previous one (e.g. released@2.5)")
+        schedule.append((t, state == "held"))
+    return tuple(schedule)
+
+
 def _file_descriptors(buses: list[can.BusABC]) -> list[int]:
     """Every bus's file descriptor, or [] if one of them has none."""
     fds = []
@@ -120,12 +149,14 @@ class CanDeviceHost:
     ``record_capacity`` > 0 keeps that many ground-truth samples (:meth:`save_record`).
     ``hand_force`` (N, world, 3) is a constant force of an operator's hand on the tool, for an
     emulated leader arm (``python -m master --hal can``); it is added to the drives' torques as
-    ``J^T F`` before the plant's actuator limits.
+    ``J^T F`` before the plant's actuator limits. ``deadman`` is the dead-man switch of a leader
+    arm whose file names its input: ``"held"``, ``"released"`` or a schedule
+    (:func:`parse_deadman_schedule`); :meth:`set_deadman` changes it at any time.
     """
 
     def __init__(self, hw: HardwareConfig, buses: dict[str, can.BusABC], plant: SlavePlant,
                  joint_names: list[str], record_capacity: int = 0,
-                 hand_force: np.ndarray | None = None):
+                 hand_force: np.ndarray | None = None, deadman: str = "held"):
         self.hw, self.buses, self.plant = hw, buses, plant
         self.hand_force = None if hand_force is None else np.asarray(hand_force, dtype=float)
         # ground truth at each sample instant (SYNC, or an MIT step), for plots and analysis
@@ -134,6 +165,7 @@ class CanDeviceHost:
         self.joint_torque = np.zeros(plant.n)
         self.steps = 0
         self._emulators: dict[str, list[tuple[_TapBus, object]]] = {n: [] for n in buses}
+        self.drives_by_joint: dict[str, EmulatedCia402Drive] = {}
         self._mit_commands: dict[int, int] = {}
         self._sync_buses = set()
         self._synced_drives: list[EmulatedCia402Drive] = []
@@ -149,6 +181,7 @@ class CanDeviceHost:
                                                encoder_counts=d.encoder_counts)
                 self._sync_buses.add(d.bus)
                 self._synced_drives.append(emulator)
+                self.drives_by_joint[d.joint] = emulator
             else:
                 emulator = MitMotorEmulator(tap, d.node_id, d.model, proxy)
                 self._mit_commands[d.node_id] = 0
@@ -161,6 +194,43 @@ class CanDeviceHost:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.error: BaseException | None = None
+        self._deadman_input = (hw.leader.deadman if hw.leader is not None
+                               and isinstance(hw.leader.deadman, DeadmanInput) else None)
+        self._deadman_schedule = list(parse_deadman_schedule(deadman))
+        self._started_at: float | None = None
+        self.deadman_held = False
+        self.set_deadman(self._deadman_schedule[0][1])
+
+    def set_deadman(self, held: bool) -> None:
+        """The operator holds (True) or lets go of (False) the dead-man switch: the named bit
+        of that drive's 0x60FD, with the file's polarity (a no-op without one)."""
+        self.deadman_held = held
+        d = self._deadman_input
+        if d is None:
+            return
+        drive = self.drives_by_joint[d.joint]
+        bit_set = held == d.active_high
+        drive.digital_inputs = (drive.digital_inputs | (1 << d.bit) if bit_set
+                                else drive.digital_inputs & ~(1 << d.bit))
+
+    def _timers(self, now: float) -> float:
+        """Run the schedule and the drives' timers; the seconds until the next one is due."""
+        if self._started_at is None:
+            self._started_at = now
+        wait = 1.0
+        while len(self._deadman_schedule) > 1:
+            at = self._started_at + self._deadman_schedule[1][0]
+            if now < at:
+                wait = at - now
+                break
+            self._deadman_schedule.pop(0)
+            self.set_deadman(self._deadman_schedule[0][1])
+        for drive in self._synced_drives:
+            drive.check_timers()
+            due = drive.next_timer_s()
+            if due is not None:
+                wait = min(wait, due)
+        return wait
 
     def _step_plant(self) -> None:
         tau = self.joint_torque.copy()
@@ -231,6 +301,7 @@ class CanDeviceHost:
         first = sorted(self._sync_buses)[0] if self._sync_buses else buses[0][0]
         wake_name, wake_bus = first, self.buses[first]
         while not stop.is_set():
+            wait_s = self._timers(time.monotonic())
             idle = True
             for name, bus in buses:
                 # a bounded batch per bus: a flooded bus cannot keep the others (or stop) waiting
@@ -243,9 +314,9 @@ class CanDeviceHost:
             if not idle:
                 continue
             if fds:
-                select.select(fds, [], [], 50 * poll_s)
+                select.select(fds, [], [], min(50 * poll_s, wait_s + 2e-4))
             else:
-                msg = wake_bus.recv(poll_s)
+                msg = wake_bus.recv(min(poll_s, wait_s + 2e-4))
                 if msg is not None:
                     self.handle(wake_name, msg)
 

@@ -37,9 +37,11 @@ class CanPlantIO:
         self._device, self._mine = virtual_bus_pair(hw, tag)
         self.plant = plant
         self.host = CanDeviceHost(hw, self._device, plant, joint_names).start_thread()
-        # lockstep: wait as long as the emulators need, and never call that a miss
+        # lockstep: wait as long as the emulators need, and never call that a miss; and no
+        # drive-side heartbeat watchdog, since lockstep is not real time (the runner may pause
+        # between cycles longer than a consumer time)
         self.hal = CanSlaveHal(node, hw, buses=self._mine, reply_timeout_s=0.2,
-                               miss_limit=10**9)
+                               miss_limit=10**9, drive_watchdog=False)
         self.hal.configure()
         self.torque_limit = self.hal.torque_limit
         self._activated = False
