@@ -170,3 +170,25 @@ def test_config_is_not_mutated_by_a_run():
     short = dataclasses.replace(config, duration=0.3)
     experiments.run_one(short, experiments.RunSpec("position-position", True, "foam"))
     assert dataclasses.asdict(config) == before
+
+
+def test_matrix_refuses_a_gain_above_mbfcs_bound_before_running():
+    from common.config import ConfigError as CommonConfigError
+
+    config = load_config()
+    config = dataclasses.replace(config, control=dataclasses.replace(config.control, kv=200.0))
+    with pytest.raises(CommonConfigError, match="Largest admissible kv"):
+        experiments.run_matrix(config, jobs=2)
+    without_mbfc = dataclasses.replace(config, mbfc=(False,), duration=0.2,
+                                       architectures=("position-position",),
+                                       environments=("foam",))
+    assert len(experiments.run_matrix(without_mbfc)) == 1  # K_v unused: nothing to refuse
+
+
+def test_a_diverging_run_raises_run_failed_instead_of_reporting_nan(monkeypatch):
+    monkeypatch.setattr(experiments, "check_experiment_gains", lambda config: None)
+    config = load_config()
+    config = dataclasses.replace(config, duration=1.0,
+                                 control=dataclasses.replace(config.control, kv=1000.0))
+    with pytest.raises(experiments.RunFailed, match="non-finite torque command"):
+        experiments.run_one(config, experiments.RunSpec("position-position", True, "aluminum"))

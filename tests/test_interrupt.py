@@ -240,3 +240,19 @@ def test_a_signal_during_start_up_stops_the_start_up_with_status_0(tmp_path, com
     c.wait_for_output("starting")
     check_clean_stop(c, sig, False, 0)
     assert "shutdown" in c.out.read_text()  # the node's torque-off path ran
+
+
+def test_demo_with_the_slave_on_can_stops_inside_its_private_namespace(tmp_path, commands):
+    """The udp_multicast demo re-runs itself in a network namespace: the signal is passed on
+    and the emulators, slave and master inside are stopped too."""
+    from common.can import netns
+
+    reason = netns.unavailable_reason()
+    if reason:
+        pytest.skip(f"no private network namespace here: {reason}")
+    c = Command(["-m", "sim", "demo", "--slave-hal", "can", "--duration", "60", "--out",
+                 str(tmp_path / "out")], tmp_path)
+    commands.append(c)
+    c.wait_for_children(4)  # the demo in the namespace, can-devices, slave, master
+    time.sleep(1.0)
+    check_clean_stop(c, signal.SIGINT, False, 130)
