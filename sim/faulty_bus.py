@@ -5,6 +5,8 @@ what this side receives (and, for bus-off, sends), with their own seeded random 
 test run is repeatable:
 
 - ``drop``: probability that a received frame is lost;
+- ``drop_ids``: identifiers whose received frames are all lost (a node that stopped answering,
+  seen from here); settable at any time;
 - ``delay_s``: every received frame is held this long before it is delivered;
 - ``corrupt``: probability that a received frame's data is garbled (one byte XOR 0xFF, or the
   length cut), as a frame that passed a broken transceiver would be;
@@ -37,6 +39,7 @@ class FaultyBus(can.BusABC):
                  corrupt: float = 0.0, seed: int = 0, **kwargs):
         self.inner = inner
         self.drop = drop
+        self.drop_ids: set[int] = set()
         self.delay_s = delay_s
         self.corrupt = corrupt
         self._rng = random.Random(seed)
@@ -98,7 +101,9 @@ class FaultyBus(can.BusABC):
                 wait = due if wait is None else min(wait, due)
             msg = self.inner.recv(wait)
             if msg is not None:
-                if self.drop and self._rng.random() < self.drop:
+                if msg.arbitration_id in self.drop_ids:
+                    self.dropped += 1
+                elif self.drop and self._rng.random() < self.drop:
                     self.dropped += 1
                 elif self.corrupt and self._rng.random() < self.corrupt:
                     self.corrupted += 1

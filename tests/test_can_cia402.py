@@ -9,6 +9,7 @@ channel sees every frame either side sends. Expected bytes are written by hand f
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 import time
@@ -35,6 +36,8 @@ from common.can.cia402 import (
     decode_tpdo2,
     emcy_text,
     encode_rpdo1,
+    encode_tpdo1,
+    encode_tpdo2,
     joint_angle_to_counts,
     joint_torque_to_permille,
     joint_velocity_to_units,
@@ -646,3 +649,183 @@ def test_on_frame_never_raises(base, data, remote):
         assert isinstance(reading.state, PowerState)
     finally:
         bus.shutdown()
+
+
+# -- start-up robustness, samples tied to their SYNC --------------------------------------------
+
+
+def test_the_first_sdo_after_a_boot_up_is_retried():
+    """A drive that has just booted drops the first SDO request: configure asks again rather
+    than calling the drive absent."""
+    rig = Rig(sdo_deaf_after_boot=1)
+    try:
+        rig.drive.configure()
+        assert rig.emulator.counters.sdo_dropped == 1
+        assert rig.drive.configured
+    finally:
+        rig.close()
+
+
+def test_modes_of_operation_display_is_polled_until_cst():
+    rig = Rig(mode_switch_reads=3)  # 0x6061 shows the old mode for three reads
+    try:
+        rig.drive.configure()
+        requests = [bytes(m.data).hex() for m in rig.spied() if m.arbitration_id == 0x600 + NODE]
+        assert requests.count("4061600000000000") == 4  # upload 0x6061, until it shows 10
+    finally:
+        rig.close()
+    rig = Rig(mode_switch_reads=10**9)  # never switches
+    try:
+        with pytest.raises(DriveConfigurationError, match=r"0x6061 = 0 0.2 s after writing"):
+            rig.drive.configure(timeout_s=0.2)
+    finally:
+        rig.close()
+
+
+def _tpdos(position_counts: int) -> list[can.Message]:
+    return [frame(0x180 + NODE, encode_tpdo1(0x0237, position_counts).hex()),
+            frame(0x280 + NODE, encode_tpdo2(0, 0).hex())]
+
+
+def test_a_late_tpdo_is_never_the_next_cycles_sample():
+    """Cycle k's TPDOs miss its deadline. Arriving before cycle k+1's SYNC, or after it (ahead
+    of k+1's own), they are not k+1's sample; k+1's own TPDOs are."""
+    drive = Cia402Drive(CONFIG, can.Bus(interface="virtual", channel="late-tpdo"))
+    try:
+        drive.sync_sent()  # cycle k: nothing by the deadline
+        assert not drive.reading().fresh
+        for msg in _tpdos(100):  # k's, late, before k+1's SYNC
+            drive.on_frame(msg)
+        drive.sync_sent()  # cycle k+1
+        assert not drive.sample_ready
+        drive.reading()
+        drive.sync_sent()  # cycle k+2: its SYNC went out before k+1's replies came
+        for msg in _tpdos(200):  # k+1's, late, after k+2's SYNC
+            drive.on_frame(msg)
+        assert not drive.sample_ready
+        for msg in _tpdos(300):  # k+2's own
+            drive.on_frame(msg)
+        reading = drive.reading()
+        assert reading.fresh
+        assert reading.position_rad == pytest.approx(counts_to_joint_angle(CONFIG, 300))
+        # the ones after k+2's SYNC were booked as stale (those before it answered SYNC k)
+        assert drive.counters.stale == 2
+    finally:
+        drive._bus.shutdown()
+
+
+# -- the emulated drive as CiA 402 has it ----------------------------------------------------------
+
+
+class FakeClock:
+    def __init__(self):
+        self.t = 1000.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def sdo(rig: Rig, hex_request: str) -> str:
+    """One raw SDO request from the spy; the response's bytes."""
+    rig.spied()
+    rig.spy.send(frame(0x600 + NODE, hex_request))
+    deadline = time.monotonic() + 2.0
+    while time.monotonic() < deadline:
+        for msg in rig.spied():
+            if msg.arbitration_id == 0x580 + NODE:
+                return bytes(msg.data).hex()
+        time.sleep(0.002)
+    pytest.fail(f"no SDO response to {hex_request}")
+
+
+def settle(seconds: float = 0.03) -> None:
+    time.sleep(seconds)  # the emulator thread serves every 5 ms
+
+
+def test_emulated_drive_applies_rpdos_at_sync_only_and_a_controlword_by_sdo_at_once(rig):
+    rig.drive.configure()
+    rig.enable()
+    rig.spy.send(frame(0x200 + NODE, encode_rpdo1(0x000F, 200).hex()))  # no SYNC yet
+    settle()
+    assert rig.emulator.applied_motor_torque_Nm == 0.0
+    rig.spy.send(sync_frame())
+    settle()
+    assert rig.emulator.applied_motor_torque_Nm == pytest.approx(0.2 * 0.5)  # 200 permille
+    # 2B 40 60 00 00 00: controlword disable voltage by SDO; no SYNC follows
+    assert sdo(rig, "2b40600000000000") == "6040600000000000"
+    assert rig.emulator.power_state is PowerState.SWITCH_ON_DISABLED
+    assert rig.emulator.applied_motor_torque_Nm == 0.0
+
+
+def test_emulated_drive_keeps_its_power_stage_in_pre_operational(rig):
+    """NMT pre-operational stops the PDOs but is no abort connection event (CiA 402): the
+    drive stays enabled with its last target until a controlword by SDO."""
+    rig.drive.configure()
+    rig.enable()
+    rig.cycle(2.0)
+    rig.cycle(2.0)
+    torque = rig.emulator.applied_motor_torque_Nm
+    assert torque != 0.0
+    rig.spied()
+    rig.spy.send(nmt_frame(0x80, NODE))
+    rig.spy.send(frame(0x200 + NODE, encode_rpdo1(0x000F, 0).hex()))
+    rig.spy.send(sync_frame())
+    settle()
+    assert rig.emulator.nmt_state.name == "PRE_OPERATIONAL"
+    assert rig.emulator.power_state is PowerState.OPERATION_ENABLED
+    assert rig.emulator.applied_motor_torque_Nm == torque  # the RPDO was not applied
+    assert [m for m in rig.spied() if m.arbitration_id == 0x180 + NODE] == []  # no TPDOs
+
+
+@pytest.mark.parametrize("option, after", [(1, PowerState.FAULT),
+                                           (2, PowerState.SWITCH_ON_DISABLED),
+                                           (3, PowerState.QUICK_STOP_ACTIVE)])
+def test_emulated_heartbeat_consumer_and_abort_connection_option(option, after):
+    clock = FakeClock()
+    config = dataclasses.replace(CONFIG, heartbeat_producer_id=0x7F, heartbeat_consumer_ms=50,
+                                 abort_connection_option=option)
+    rig = Rig(config, clock=clock)
+    try:
+        rig.drive.configure()
+        assert rig.emulator.object_value(0x1016, 1) == 0x007F_0032
+        assert rig.emulator.object_value(0x6007) == option
+        rig.enable()
+        rig.cycle(2.0)
+        rig.cycle(2.0)
+        clock.t += 1.0  # no heartbeat seen yet: nothing is watched
+        settle()
+        assert rig.emulator.power_state is PowerState.OPERATION_ENABLED
+        rig.spy.send(frame(0x77F, "05"))
+        settle()
+        clock.t += 0.049
+        settle()
+        assert rig.emulator.power_state is PowerState.OPERATION_ENABLED
+        rig.spied()
+        clock.t += 0.002  # 51 ms since the heartbeat
+        settle()
+        assert rig.emulator.power_state is after
+        assert rig.emulator.applied_motor_torque_Nm == 0.0
+        assert rig.emulator.nmt_state.name == "PRE_OPERATIONAL"  # 0x1029 default
+        emcy = [bytes(m.data).hex() for m in rig.spied() if m.arbitration_id == 0x080 + NODE]
+        assert emcy[0] == "3081110000000000"  # 0x8130, error register 0x11
+    finally:
+        rig.close()
+
+
+def test_a_heartbeat_consumer_entry_for_another_producer_is_not_fed_by_ours():
+    clock = FakeClock()
+    config = dataclasses.replace(CONFIG, heartbeat_producer_id=0x70, heartbeat_consumer_ms=50)
+    rig = Rig(config, clock=clock)
+    try:
+        rig.drive.configure()
+        rig.enable()
+        rig.spy.send(frame(0x770, "05"))  # the watched producer, once
+        settle()
+        for _ in range(5):
+            rig.spy.send(frame(0x77F, "05"))  # someone else's heartbeats
+            clock.t += 0.02
+            settle(0.01)
+        settle()
+        assert rig.emulator.power_state is PowerState.SWITCH_ON_DISABLED
+    finally:
+        rig.close()
