@@ -34,6 +34,9 @@ logger = logging.getLogger(__name__)
 __all__ = ["EXIT_STATUS", "Interrupted", "build_parser", "raise_on_stop_signals", "run",
            "worker_ignores_stop_signals"]
 
+GIL_SWITCH_INTERVAL_S = 1e-4
+"""The interpreter's thread switch interval in the node processes (``sys.setswitchinterval``)."""
+
 #: The documented exit statuses of ``python -m slave`` and ``python -m master``.
 EXIT_STATUS = """exit status:
   0  stopped after --duration, or by SIGINT (Ctrl-C) or SIGTERM: torque off, HAL and Zenoh
@@ -187,6 +190,10 @@ def _run(side, node_class, parser, args, hal_arguments, phase) -> int:
     except (hal_registry.HalError, ConfigError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    # Zenoh's callbacks (validation of every peer sample) and the control loop share the GIL.
+    # CPython hands a contended GIL over only every switch interval (5 ms by default), so a
+    # flood of samples could hold the loop off a whole deadline; 0.1 ms keeps the wait short.
+    sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
     link = node = None
     try:
         try:

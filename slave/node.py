@@ -35,7 +35,7 @@ import numpy as np
 from common import model as robot_model
 from common.config import NodeConfig
 from common.hal import Hal, HalError, LifecycleState
-from common.mbfc import ModelBasedForceController
+from common.mbfc import ModelBasedForceController, check_gains
 from common.messages import (
     LIVE_FLAGS,
     Flags,
@@ -85,7 +85,8 @@ class SlaveNode(NodeBase):
         self.m = len(self.axes)
         _, self.half = make_law(config.law, self.gains)
         self.mbfc = None
-        if config.mbfc:
+        if config.mbfc:  # refuse gains that break MBFC's discrete passivity bound (ConfigError)
+            check_gains(self.model, c.kv, c.period, robot=config.robot, epsilon=c.epsilon)
             self.mbfc = ModelBasedForceController(self.model.clone(), epsilon=c.epsilon,
                                                   kv=c.kv, torque_limit=hal.torque_limit)
         self.supervisor = SlaveSupervisor(config.supervisor, self.dt)

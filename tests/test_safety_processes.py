@@ -1,0 +1,168 @@
+"""Safety of the slave process against its inputs, across real processes over Zenoh.
+
+The slave (``python -m slave --hal sim``) runs as an OS process; the masters are the real
+``python -m master --hal sim`` process or peers written from the wire format
+(``tests/peers.py``): a master with explicit flags, a second publisher, a junk flood. Every
+assertion is read from the slave's own recording and status key. Timing bounds are generous
+safety bounds (a shared, noisy 2-core machine), not benchmarks; ``bench/safety.py`` measures.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from common.messages import LIVE_FLAGS, Flags
+from tests.peers import ScriptedMaster
+from tests.test_processes import (
+    ENGAGED,
+    HOLD,
+    IDLE,
+    ROOT,
+    endpoint,
+    master,
+    procs,
+    slave,
+    wait_until,
+)
+
+__all__ = ["endpoint", "procs"]  # fixtures, re-exported for pytest
+
+
+def state_at(d: dict, seq_at_least: int) -> tuple[int, int]:
+    """(state, t_ns) of the first slave cycle that had taken master seq >= ``seq_at_least``."""
+    i = int(np.flatnonzero(d["peer_seq"] >= seq_at_least)[0])
+    return int(d["state"][i]), int(d["t_ns"][i])
+
+
+def test_deadman_engagement_needs_both_flags_a_fresh_press_and_a_handle_at_rest(
+        endpoint, tmp_path, procs):
+    peer = ScriptedMaster(endpoint, flags=LIVE_FLAGS).start()  # requesting before the slave
+    try:
+        s = slave(endpoint, tmp_path, procs)
+        assert peer.wait_status(lambda st: st["cycles"] > 1500, 30.0)
+        # a request held since before the slave started is not a fresh request
+        assert {st["supervisor"]["state"] for st in peer.statuses} == {"idle"}
+        # ENGAGE_REQUEST alone (no dead-man): never engages
+        peer.flags = Flags.ENGAGE_REQUEST
+        time.sleep(1.0)
+        # both flags now (the release above arms it), but the handle moves at 115 mm/s
+        peer.xdot = (-0.115, 0.0)
+        peer.flags = LIVE_FLAGS
+        time.sleep(1.0)
+        assert {st["supervisor"]["state"] for st in peer.statuses} == {"idle"}
+        peer.xdot = (0.0, 0.0)  # at rest: engages
+        assert peer.wait_status(lambda st: st["supervisor"]["state"] == "engaged", 5.0)
+        time.sleep(0.5)
+        peer.flags = Flags.ENGAGE_REQUEST  # the operator lets go of the dead-man
+        released_seq = peer.sent[-1].seq + 1
+        assert peer.wait_status(lambda st: st["supervisor"]["state"] == "idle", 5.0)
+        peer.flags = LIVE_FLAGS  # pressed again after the torque-off: engages again
+        assert peer.wait_status(lambda st: st["supervisor"]["state"] == "engaged", 5.0)
+    finally:
+        peer.close()
+    assert s.stop()[0] == 0
+    d = s.data()
+    state, t_hold = state_at(d, released_seq)
+    assert state == HOLD  # in the very cycle that took the first released message
+    t_release = next(m.t_ns for m in peer.sent if m.seq == released_seq)
+    assert t_hold - t_release < 50e6  # ns: generous bound, one cycle plus the link
+    engaged = np.flatnonzero(d["state"] == ENGAGED)
+    first = engaged[0]
+    assert np.all(d["state"][:first] == IDLE)
+    # the engagement came from a live message with the handle at rest
+    taken = {m.seq: m for m in peer.sent}[int(d["peer_seq"][first])]
+    assert taken.flags == LIVE_FLAGS and taken.xdot == (0.0, 0.0)
+    assert not d["torque_on"][:first].any()
+
+
+@pytest.mark.parametrize("how", ["own-stream", "copied-stream", "interleaved"])
+def test_a_second_master_is_never_acted_on_and_the_real_one_regains_the_coupling(
+        endpoint, tmp_path, procs, how):
+    s = slave(endpoint, tmp_path, procs)
+    master(endpoint, tmp_path, procs)
+    assert wait_until(lambda: "-> engaged" in s.log.read_text(), 30.0), s.log.read_text()
+    time.sleep(1.0)
+    intruder = ScriptedMaster(endpoint)
+    try:
+        assert wait_until(lambda: intruder.slave is not None and intruder.statuses, 10.0)
+        if how != "own-stream":  # forges the real master's id, as the slave's status shows it
+            intruder.stream_id = int(intruder.statuses[-1]["messages"]["stream_id"], 16)
+        if how == "interleaved":
+            intruder.next_seq = lambda _i, sl: 0 if sl is None else sl.echo_seq + 1
+        else:
+            intruder.next_seq = lambda i, _sl: 10**9 + i
+        target = np.array(intruder.slave.x) + np.array([0.05, 0.05])  # 7 cm off the slave
+        intruder.x = tuple(target.tolist())
+        t_in = time.monotonic_ns()
+        intruder.start()
+        conflict = intruder.wait_status(
+            lambda st: st["supervisor"]["conflict"].startswith("two masters"), 5.0)
+        assert conflict is not None, intruder.statuses[-1]["supervisor"]
+        assert conflict["supervisor"]["state"] in ("hold", "idle")
+        time.sleep(1.5)
+        intruder.stop()
+        t_out = time.monotonic_ns()
+        assert wait_until(lambda: intruder.statuses[-1]["supervisor"]["conflict"] == "", 5.0)
+    finally:
+        intruder.close()
+    assert wait_until(lambda: s.log.read_text().count("-> engaged") >= 2, 10.0), \
+        s.log.read_text()
+    assert s.stop()[0] == 0
+    d = s.data()
+    t = d["t_ns"]
+    during = (t >= t_in) & (t <= t_out)
+    state = d["state"]
+    # HOLD (then IDLE) within a few cycles of the intruder's first message, and never ENGAGED
+    first_off = int(np.flatnonzero(during & (state != ENGAGED))[0])
+    assert t[first_off] - t_in < 100e6, (t[first_off] - t_in) / 1e6
+    assert not np.any(during & (t > t[first_off]) & (state == ENGAGED))
+    assert not np.any(d["peer_seq"] >= 10**9)  # never took a forged message
+    # no motion toward the intruder's command
+    x = d["x_true"][:, :2]
+    x0 = x[np.flatnonzero(during)[0]]
+    toward = (x[during] - x0) @ ((target - x0) / np.linalg.norm(target - x0))
+    assert toward.max() < 1e-3, toward.max()  # m
+    # the real master regains the coupling within 2.5 s of the intruder leaving
+    again = np.flatnonzero((t > t_out) & (state == ENGAGED))
+    assert again.size and (t[again[0]] - t_out) / 1e9 <= 2.5, (t[again[0]] - t_out) / 1e9
+
+
+def test_junk_floods_never_decouple_crash_or_move_the_slave(endpoint, tmp_path, procs):
+    s = slave(endpoint, tmp_path, procs)
+    m = master(endpoint, tmp_path, procs)
+    assert wait_until(lambda: "-> engaged" in s.log.read_text(), 30.0), s.log.read_text()
+    time.sleep(1.0)  # the engagement ramp is over
+    # the flood comes from a process of its own at nice 19: an attacker's CPU is not the slave's
+    flood = subprocess.run([sys.executable, "-m", "tests.peers", "junk", endpoint,
+                            "2000", "2", "10000", "2", "0", "2"], cwd=ROOT,
+                           capture_output=True, text=True, timeout=60)
+    assert flood.returncode == 0, flood.stderr
+    windows = [json.loads(line) for line in flood.stdout.splitlines()]
+    sent = windows[-1]["sent"]
+    time.sleep(0.3)
+    assert s.popen.poll() is None  # alive
+    assert m.stop()[0] == 0
+    assert s.stop()[0] == 0
+    d = s.data()
+    counts = json.loads(str(d["meta_status"]))["messages"]
+    assert counts["received"] == counts["accepted"] + counts["rejected_total"]
+    assert counts["handler_errors"] == 0
+    # the paced floods arrive nearly whole; of the unpaced one, Zenoh's DROP congestion control
+    # discards most on the way (the slave counts what it receives)
+    paced = sum(round(w["achieved"] * (w["t1"] - w["t0"]) / 1e9) for w in windows if w["rate"])
+    assert counts["rejected_total"] >= 0.5 * paced and sent > paced
+    assert counts["rejected"]["other-stream"] == 0  # junk is never a second master
+    for w in windows:
+        window = (d["t_ns"] >= w["t0"]) & (d["t_ns"] <= w["t1"])
+        engaged = float(np.mean(d["state"][window] == ENGAGED))
+        print(f"junk at {w['rate'] or 'max'} /s (sent {w['achieved']:.0f} /s): "
+              f"engaged {engaged:.4f}")
+        # a safety bound (the main branch before this change held 26-98 % of the time at
+        # 2k/s); bench/safety.py measures the fraction itself, against the 99 % target
+        assert engaged >= 0.95, (w, engaged)
