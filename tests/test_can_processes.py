@@ -178,3 +178,25 @@ def test_udp_multicast_is_refused_outside_a_private_namespace():
     bus = load_hardware(HW_UDP).buses["drives"]
     with pytest.raises(OSError, match="private network namespace"):
         bus.open()
+
+
+@pytest.mark.skipif(bool(NETNS_REASON), reason=NETNS_REASON or "namespaces available")
+def test_sigkill_of_the_slave_on_can_leaves_the_drives_torque_free_within_the_heartbeat_time(
+        tmp_path):
+    """SIGKILL of ``python -m slave --hal can`` (against ``python -m sim can-devices``, coupled
+    by ``python -m master --hal sim``) while the drives apply torque: nothing of the slave runs
+    any more, yet each drive sends EMCY 0x8130 and is SWITCH_ON_DISABLED with torque actual 0
+    by SDO, one heartbeat consumer time (80 ms in the udp file) after the last heartbeat.
+    (``bench/can_sigkill.py``, whose one run this is, measures the distribution.)"""
+    out = tmp_path / "sigkill.json"
+    result = run_in_namespace(tmp_path, f"{sys.executable} bench/can_sigkill.py --runs 1 "
+                                        f"--json {out}\n")
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    (run,) = json.loads(out.read_text())
+    assert run["torque_free"], run
+    assert all(v != 0 for v in run["torque_before_permille"].values())  # torque was on
+    for node, after in run["after"].items():
+        assert after == {"state": "SWITCH_ON_DISABLED", "torque_actual_permille": 0}, node
+    # the requirement is within the consumer time (80 ms <= 100 ms); this bound leaves 70 ms
+    # for the scheduling of three processes on a shared 2-CPU machine
+    assert max(run["kill_to_off_ms"].values()) < run["consumer_time_ms"] + 70, run

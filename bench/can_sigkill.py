@@ -1,0 +1,228 @@
+"""Time from SIGKILL of the slave process to torque-free CiA 402 drives, across processes.
+
+``python bench/can_sigkill.py [--runs 20] [--hardware FILE] [--json FILE]`` (as root: it runs
+in a private network namespace, made with ``unshare -n`` when it is not in one already).
+
+Each run starts ``python -m sim can-devices`` (the emulated drives and F/T sensor on
+``udp_multicast``), ``python -m slave --hal can`` and ``python -m master --hal sim`` (the
+operator model, which engages the coupling), waits until both drives report OPERATION_ENABLED
+with a non-zero torque in their TPDOs, and sends SIGKILL to the slave. An observer on the drives'
+bus (this process, a passive CANopen node) then sees only what a CiA 301/402 master would:
+
+- the HAL's last heartbeat (0x700 + its node id) before the kill;
+- each drive's EMCY 0x8130 (heartbeat consumer event), the moment its 0x6007 action (disable
+  voltage) took the torque off;
+- by SDO after that: statusword 0x6041 (must not be OPERATION_ENABLED) and torque actual
+  0x6077 (must be 0).
+
+It prints, per drive and over all drives, the time from SIGKILL to the EMCY (torque-free) and
+from the last heartbeat to the EMCY (the consumer time), as median / p90 / max over the runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import statistics
+import struct
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+HW_UDP = ROOT / "sim" / "hardware" / "paper_2dof_udp.toml"
+EMCY_HEARTBEAT = 0x8130
+
+
+def _start(args: list[str], log: Path) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, *args], cwd=ROOT, stdout=log.open("w"),
+                            stderr=subprocess.STDOUT)
+
+
+def _wait_line(log: Path, text: str, timeout: float) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if log.exists() and text in log.read_text():
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def _sdo_upload(bus, node: int, index: int, timeout: float = 0.5) -> int | None:
+    """Expedited SDO upload (CiA 301: 40 idx_lo idx_hi sub 00 00 00 00); None on no answer."""
+    import can
+
+    bus.send(can.Message(arbitration_id=0x600 + node, is_extended_id=False,
+                         data=bytes([0x40, index & 0xFF, index >> 8, 0, 0, 0, 0, 0])))
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        msg = bus.recv(0.05)
+        if msg is not None and msg.arbitration_id == 0x580 + node and msg.data[0] & 0xE0 == 0x40:
+            if msg.data[1] | msg.data[2] << 8 == index:
+                return struct.unpack_from("<I", bytes(msg.data), 4)[0]
+    return None
+
+
+def measure_once(hardware: Path, tmp: Path, port: int) -> dict:
+    """One run (module docstring); must run in a loopback-only network namespace."""
+    from common.can.cia402 import PowerState, statusword_to_state
+    from common.can.hardware import load_hardware
+
+    hw = load_hardware(hardware)
+    nodes = [d.node_id for d in hw.drives if d.protocol == "cia402"]
+    bus_name = next(d.bus for d in hw.drives if d.protocol == "cia402")
+    hb_id = 0x700 + hw.heartbeat.node_id
+    endpoint = f"tcp/127.0.0.1:{port}"
+    procs = []
+    result: dict = {"consumer_time_ms": hw.heartbeat.consumer_time_ms}
+    bus = hw.buses[bus_name].open()
+    try:
+        devices = _start(["-m", "sim", "can-devices", "--hardware", str(hardware),
+                          "--environment", "free", "--duration", "60"], tmp / "devices.log")
+        procs.append(devices)
+        if not _wait_line(tmp / "devices.log", "can-devices up", 30):
+            raise RuntimeError("can-devices did not start:\n" + (tmp / "devices.log").read_text())
+        slave = _start(["-m", "slave", "--hal", "can", "--hardware", str(hardware),
+                        "--environment", "free", "--listen", endpoint, "--duration", "40"],
+                       tmp / "slave.log")
+        procs.append(slave)
+        if not _wait_line(tmp / "slave.log", "slave up", 30):
+            raise RuntimeError("the slave did not start:\n" + (tmp / "slave.log").read_text())
+        master = _start(["-m", "master", "--hal", "sim", "--connect", endpoint,
+                         "--duration", "40"], tmp / "master.log")
+        procs.append(master)
+        # wait until every drive is enabled and producing torque
+        last_heartbeat = None  # when this observer last received the HAL's heartbeat
+        status: dict[int, int] = {}
+        torque: dict[int, int] = {}
+        enabled_since = None
+        deadline = time.monotonic() + 30
+        while True:
+            if time.monotonic() > deadline:
+                raise RuntimeError("the drives were never enabled with torque:\n"
+                                   + (tmp / "slave.log").read_text()[-3000:])
+            msg = bus.recv(0.1)
+            if msg is None:
+                continue
+            can_id = msg.arbitration_id
+            if can_id == hb_id:
+                last_heartbeat = time.monotonic()
+            elif can_id - 0x180 in nodes and len(msg.data) == 6:
+                status[can_id - 0x180] = struct.unpack_from("<H", bytes(msg.data))[0]
+            elif can_id - 0x280 in nodes and len(msg.data) == 6:
+                torque[can_id - 0x280] = struct.unpack_from("<h", bytes(msg.data), 4)[0]
+            on = all(statusword_to_state(status.get(n, 0)) is PowerState.OPERATION_ENABLED
+                     and torque.get(n, 0) != 0 for n in nodes)
+            if not on:
+                enabled_since = None
+            elif enabled_since is None:
+                enabled_since = time.monotonic()
+            elif time.monotonic() - enabled_since > 0.5:  # coupled and steady for 0.5 s
+                break
+        result["torque_before_permille"] = {str(n): torque[n] for n in nodes}
+        while (msg := bus.recv(0.0)) is not None:  # what came in so far
+            if msg.arbitration_id == hb_id:
+                last_heartbeat = time.monotonic()
+        t_kill = time.monotonic()
+        os.kill(slave.pid, signal.SIGKILL)
+        emcy_at: dict[int, float] = {}
+        deadline = t_kill + 2.0
+        while len(emcy_at) < len(nodes) and time.monotonic() < deadline:
+            msg = bus.recv(0.01)
+            if msg is None:
+                continue
+            now = time.monotonic()
+            node = msg.arbitration_id - 0x080
+            if node in nodes and len(msg.data) == 8 and \
+                    struct.unpack_from("<H", bytes(msg.data))[0] == EMCY_HEARTBEAT:
+                emcy_at.setdefault(node, now)
+        slave.wait(5)
+        result["kill_to_off_ms"] = {str(n): 1e3 * (emcy_at[n] - t_kill) for n in emcy_at}
+        if last_heartbeat is not None:  # a heartbeat in flight at the kill is not counted
+            result["last_heartbeat_to_kill_ms"] = 1e3 * (t_kill - last_heartbeat)
+        confirmed = {}
+        for n in nodes:
+            word = _sdo_upload(bus, n, 0x6041)
+            actual = _sdo_upload(bus, n, 0x6077)
+            state = None if word is None else statusword_to_state(word & 0xFFFF).name
+            actual = None if actual is None else struct.unpack("<h", struct.pack(
+                "<H", actual & 0xFFFF))[0]
+            confirmed[str(n)] = {"state": state, "torque_actual_permille": actual}
+        result["after"] = confirmed
+        result["torque_free"] = len(emcy_at) == len(nodes) and all(
+            c["state"] not in (None, "OPERATION_ENABLED", "QUICK_STOP_ACTIVE")
+            and c["torque_actual_permille"] == 0 for c in confirmed.values())
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        for p in procs:
+            try:
+                p.wait(10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+        bus.shutdown()
+    return result
+
+
+def _percentile(values: list[float], q: float) -> float:
+    ordered = sorted(values)
+    return ordered[min(len(ordered) - 1, round(q * (len(ordered) - 1)))]
+
+
+def summarize(runs: list[dict]) -> str:
+    all_ms = [v for r in runs for v in r["kill_to_off_ms"].values()]
+    lines = [f"SIGKILL of python -m slave --hal can -> torque-free drives (EMCY 0x8130, then "
+             f"0x6041 / 0x6077 by SDO), {len(runs)} runs, consumer time "
+             f"{runs[0]['consumer_time_ms']} ms:"]
+    if all_ms:
+        lines.append(f"  all drives: median {statistics.median(all_ms):.1f} ms, p90 "
+                     f"{_percentile(all_ms, 0.9):.1f} ms, max {max(all_ms):.1f} ms, min "
+                     f"{min(all_ms):.1f} ms ({len(all_ms)} drive-runs)")
+    hb = [r["last_heartbeat_to_kill_ms"] for r in runs if "last_heartbeat_to_kill_ms" in r]
+    if hb:
+        lines.append(f"  last heartbeat before the kill: median {statistics.median(hb):.1f} ms, "
+                     f"max {max(hb):.1f} ms earlier")
+    bad = [i for i, r in enumerate(runs) if not r["torque_free"]]
+    lines.append(f"  confirmed torque-free by SDO in {len(runs) - len(bad)} of {len(runs)} runs"
+                 + (f" (not: runs {bad})" if bad else ""))
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--runs", type=int, default=20)
+    parser.add_argument("--hardware", default=str(HW_UDP), help="udp_multicast hardware file")
+    parser.add_argument("--json", help="write every run's figures to this file")
+    args = parser.parse_args(argv)
+    if args.runs < 1:
+        parser.error("--runs must be >= 1")
+    from common.can import netns
+
+    if not netns.loopback_only():
+        reason = netns.unavailable_reason()
+        if reason:
+            print(f"error: needs a private network namespace: {reason}", file=sys.stderr)
+            return 2
+        return subprocess.call(netns.command_in_private_namespace(
+            [sys.executable, str(Path(__file__).resolve()), *(argv or sys.argv[1:])]),
+            cwd=ROOT)
+    runs = []
+    for i in range(args.runs):
+        with tempfile.TemporaryDirectory(prefix="twoport-sigkill-") as tmp:
+            run = measure_once(Path(args.hardware), Path(tmp), 7600 + i % 50)
+        runs.append(run)
+        print(f"run {i + 1}: " + json.dumps(run), flush=True)
+    print(summarize(runs))
+    if args.json:
+        Path(args.json).write_text(json.dumps(runs, indent=2) + "\n")
+    return 0 if all(r["torque_free"] for r in runs) else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
