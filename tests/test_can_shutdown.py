@@ -379,3 +379,62 @@ def test_dead_man_schedule():
     for bad in ("pressed", "held,released", "held,released@3,held@1"):
         with pytest.raises(ValueError):
             parse_deadman_schedule(bad)
+
+
+# -- MIT motors --------------------------------------------------------------------------------
+
+
+MIT_HW = parse_hardware({
+    "buses": {"drives": {"interface": "virtual", "channel": "mit", "bitrate": 1000000}},
+    "drives": [{"joint": j, "protocol": "mit", "node_id": n, "bus": "drives", "model": "AK80-9",
+                "gear_ratio": 1.0, "encoder_counts": 65536, "torque_limit": 5.0,
+                "velocity_limit": 20.0} for j, n in (("joint1", 1), ("joint2", 2))]})
+
+
+def test_mit_motors_get_zero_torque_then_exit_motor_mode_confirmed_by_their_replies():
+    from common.can.mit import EXIT_MOTOR_MODE, MODEL_LIMITS, pack_command
+
+    rig = Rig(hw=MIT_HW)
+    try:
+        rig.hal.configure()
+        rig.hal.activate()
+        rig.run(30, tau=(1.0, -1.0))
+        motors = [e for taps in rig.host._emulators.values() for _, e in taps]
+        assert all(m.motor_mode and abs(m.applied_torque) > 0.5 for m in motors)
+        rig.spied()
+        rig.hal.cleanup()
+        frames = rig.spied()
+        zero = pack_command(0.0, 0.0, 0.0, 0.0, 0.0, MODEL_LIMITS["AK80-9"]).hex()
+        for node in (1, 2):
+            sent = [data for can_id, data in frames if can_id == node]
+            assert zero in sent and EXIT_MOTOR_MODE.hex() in sent
+            assert sent.index(EXIT_MOTOR_MODE.hex()) > sent.index(zero)
+        assert all(not m.motor_mode and m.applied_torque == 0.0 for m in motors)
+        assert rig.hal.unconfirmed_off == []
+    finally:
+        rig.close()
+
+
+def test_emulated_mit_can_timeout_drops_the_command():
+    from common.can.mit import ENTER_MOTOR_MODE, MODEL_LIMITS, pack_command
+    from sim.can_devices.mit_motor import MitMotorEmulator
+
+    now = [0.0]
+    host = can.Bus(interface="virtual", channel="mit-timeout")
+    device = can.Bus(interface="virtual", channel="mit-timeout")
+    try:
+        motor = MitMotorEmulator(device, 5, can_timeout_s=0.05, clock=lambda: now[0])
+        host.send(can.Message(arbitration_id=5, data=ENTER_MOTOR_MODE, is_extended_id=False))
+        host.send(can.Message(arbitration_id=5, is_extended_id=False, data=pack_command(
+            0.0, 0.0, 0.0, 0.0, 2.0, MODEL_LIMITS["AK80-9"])))
+        motor.process(0.1)
+        assert motor.applied_torque == pytest.approx(2.0, abs=0.01)
+        now[0] += 0.049
+        motor.process(0.0)
+        assert motor.applied_torque == pytest.approx(2.0, abs=0.01)
+        now[0] += 0.002
+        motor.process(0.0)
+        assert motor.applied_torque == 0.0 and motor.timeouts == 1
+    finally:
+        host.shutdown()
+        device.shutdown()

@@ -51,6 +51,14 @@ is defined once, below):
   between two replies (``_unwrap``).
 - Byte 6 of an 8-byte reply is the temperature in whole degrees Celsius, unsigned, no offset
   (``decode_temperature``); byte 7 an error code with the meanings of :data:`ERROR_CODES`.
+- Watchdog. The protocol has no heartbeat and no object to configure a communication timeout
+  over CAN, so the HAL can neither set nor verify one: a killed or hung host leaves the motor
+  applying its last command unless the motor's own firmware stops it. Firmwares that have a
+  "CAN timeout" setting (ASSUMED for Ben Katz's firmware and its derivatives: a timeout set in
+  the motor's serial set-up menu, 0 = off; check your motor) must have it set on the motor
+  itself, to about the CiA 402 drives' heartbeat consumer time; the emulator models it
+  (``MitMotorEmulator(can_timeout_s=...)``). Every orderly exit of the HAL still commands zero
+  torque, then EXIT, and checks the reply.
 - The motor answers every frame addressed to it, EXIT included (Katz firmware), so
   :meth:`MitDrive.configure` probes with EXIT, which is also the safe state to start from. A
   command received outside motor mode is answered but not applied, so a zero-torque command

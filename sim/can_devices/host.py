@@ -166,6 +166,7 @@ class CanDeviceHost:
         self.steps = 0
         self._emulators: dict[str, list[tuple[_TapBus, object]]] = {n: [] for n in buses}
         self.drives_by_joint: dict[str, EmulatedCia402Drive] = {}
+        self._timed: list = []  # emulators with timers (heartbeat consumer, CAN timeout)
         self._mit_commands: dict[int, int] = {}
         self._sync_buses = set()
         self._synced_drives: list[EmulatedCia402Drive] = []
@@ -185,6 +186,7 @@ class CanDeviceHost:
             else:
                 emulator = MitMotorEmulator(tap, d.node_id, d.model, proxy)
                 self._mit_commands[d.node_id] = 0
+            self._timed.append(emulator)
             self._emulators[d.bus].append((tap, emulator))
         if hw.ft_sensor is not None:
             tap = _TapBus(buses[hw.ft_sensor.bus])
@@ -225,7 +227,7 @@ class CanDeviceHost:
                 break
             self._deadman_schedule.pop(0)
             self.set_deadman(self._deadman_schedule[0][1])
-        for drive in self._synced_drives:
+        for drive in self._timed:
             drive.check_timers()
             due = drive.next_timer_s()
             if due is not None:

@@ -15,11 +15,18 @@ that the caller steps, for lockstep tests with a closed-form answer.
 There is no back door: a driver learns only what the reply frames say. Fault injection:
 :meth:`MitMotorEmulator.inject_error` makes the motor report an error code (and, like the
 firmware, stop producing torque) until it is cleared.
+
+CAN timeout (``can_timeout_s``, off by default): in motor mode, when no frame has come for that
+long the motor drops its command (zero torque, gains and feed-forward), as the firmwares with a
+CAN timeout setting do; the next command applies again. The protocol has no object for it, so
+it is set on the motor, never over CAN (:mod:`common.can.mit`, "Watchdog").
 """
 
 from __future__ import annotations
 
 import logging
+import time
+from collections.abc import Callable
 from typing import Protocol
 
 import can
@@ -90,7 +97,9 @@ class MitMotorEmulator(ThreadedEmulator):
 
     def __init__(self, bus: can.BusABC, can_id: int, model: str = "AK80-9",
                  plant: PlantJoint | None = None, master_id: int = 0x000,
-                 reply_length: int = 8, temperature_C: float = 30.0):
+                 reply_length: int = 8, temperature_C: float = 30.0,
+                 can_timeout_s: float | None = None,
+                 clock: Callable[[], float] = time.monotonic):
         if reply_length not in (6, 8):
             raise ValueError("reply_length must be 6 (older firmware) or 8")
         self.bus = bus
@@ -108,6 +117,10 @@ class MitMotorEmulator(ThreadedEmulator):
         self.applied_torque = 0.0  # N m, what the motor produces now
         self.frames_received = 0  # frames on this motor's id (any length)
         self.replies_sent = 0
+        self.can_timeout_s = can_timeout_s  # None: no CAN timeout (the firmware default)
+        self._clock = clock
+        self._last_frame_at: float | None = None
+        self.timeouts = 0  # commands dropped by the CAN timeout
 
     # -- fault injection -------------------------------------------------------------------------
     def inject_error(self, code: int) -> None:
@@ -120,12 +133,34 @@ class MitMotorEmulator(ThreadedEmulator):
     def thread_name(self) -> str:
         return f"mit-emulator-{self.can_id}"
 
+    def check_timers(self) -> None:
+        """The CAN timeout (module docstring), on the motor's clock."""
+        if (self.can_timeout_s is None or self._last_frame_at is None or not self.motor_mode
+                or self._clock() - self._last_frame_at <= self.can_timeout_s):
+            return
+        self._last_frame_at = None
+        self.last_command = None
+        self.timeouts += 1
+        self._apply(0.0)
+
+    def next_timer_s(self) -> float | None:
+        if self.can_timeout_s is None or self._last_frame_at is None or not self.motor_mode:
+            return None
+        return max(0.0, self._last_frame_at + self.can_timeout_s - self._clock())
+
+    def process(self, timeout: float = 0.0) -> int:
+        self.check_timers()
+        handled = super().process(timeout)
+        self.check_timers()
+        return handled
+
     def handle(self, msg: can.Message) -> bool:
         """React to one frame as the firmware does; True if it was addressed to this motor."""
         if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id \
                 or msg.arbitration_id != self.can_id:
             return False
         self.frames_received += 1
+        self._last_frame_at = self._clock()
         data = bytes(msg.data[:msg.dlc])
         if len(data) != 8:
             return True  # the firmware only takes 8-byte frames
