@@ -349,8 +349,10 @@ def check_gains(model: RobotModel, kv: float, period: float, *, robot: str,
     experiment's ``eps < 0``. So the check is ``K_v dt < min(1, 1+eps) lambda_min(M)``.
 
     ``lambda_min`` is the smallest eigenvalue over the joint range (:func:`min_mass_eigenvalue`).
-    A gain within ``GAIN_SAFETY_MARGIN`` of the bound passes with a warning; the message of a
-    refusal gives the largest admissible ``kv``, ``(1 - GAIN_SAFETY_MARGIN)`` times the bound.
+    A gain within ``GAIN_SAFETY_MARGIN`` (10 %) of the bound passes with a warning; the message
+    of a refusal gives the largest admissible ``kv``, ``(1 - GAIN_SAFETY_MARGIN)`` times the
+    bound: room for inertia the URDF does not know (a lighter real link, a missing rotor) and for
+    a minimum the search did not reach. The refusal itself is at the bound, no margin.
 
     Args:
         model: the robot's model (its workspace is not used: safe beside a running controller).
