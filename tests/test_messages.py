@@ -553,6 +553,34 @@ def test_releases_are_counted_even_when_superseded() -> None:
     assert receiver.released == 2 and receiver.newest.flags == live
 
 
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.tuples(st.sampled_from([MASTER_STREAM, 0xBAD, 0xF00D]),
+                          st.integers(0, 2**64 - 1) | st.integers(0, 3000),
+                          st.integers(0, 600)), max_size=80))
+def test_fuzz_streams_never_take_a_second_publisher(events) -> None:
+    """Any interleaving of three publishers, any seqs, any gaps (ms): the receiver never
+    accepts a stream other than its own while that one was heard within the window, its
+    counters add up, and within one coupling the accepted seqs only rise (or re-base)."""
+    window = 500 * 1_000_000
+    receiver = Receiver(MasterState, stream_window_ns=window)
+    t, heard = 0, {}
+    taken: list[tuple[int, int, tuple[int, int]]] = []
+    for stream, seq, gap_ms in events:
+        t += gap_ms * 1_000_000
+        coupled = receiver.stream_id
+        if receiver.accept(master(seq, stream_id=stream), t):
+            if coupled is not None and stream != coupled:
+                assert t - heard[coupled] > window  # its own stream had gone silent
+            epoch = (receiver.counters.restarts, receiver.counters.stream_changes)
+            taken.append((stream, seq, epoch))
+        heard[stream] = t
+        counters = receiver.counters
+        assert counters.received == counters.accepted + counters.rejected_total
+    for (s0, q0, e0), (s1, q1, e1) in zip(taken, taken[1:], strict=False):
+        if s0 == s1 and e0 == e1:
+            assert q1 > q0
+
+
 def test_receiver_reset_forgets_sequence_keeps_counters() -> None:
     receiver = Receiver(MasterState)
     receiver.accept(master(50), 1)
