@@ -406,15 +406,15 @@ class EmulatedCia402Drive(ThreadedEmulator):
         (s) for the first one. Returns the number of frames handled."""
         with self._lock:
             self._apply_injections()
-            self._check_heartbeat()
             handled = 0
             msg = self._bus.recv(timeout)
             while msg is not None:
-                self._check_heartbeat()  # a frame late in the queue does not rescue it
                 self._dispatch(msg)
                 handled += 1
                 msg = self._bus.recv(0.0)
             self._apply_injections()
+            # after the frames that were waiting: a heartbeat that reached the drive in time
+            # counts even if this emulator was slow to look at it
             self._check_heartbeat()
             return handled
 

@@ -303,7 +303,6 @@ class CanDeviceHost:
         first = sorted(self._sync_buses)[0] if self._sync_buses else buses[0][0]
         wake_name, wake_bus = first, self.buses[first]
         while not stop.is_set():
-            wait_s = self._timers(time.monotonic())
             idle = True
             for name, bus in buses:
                 # a bounded batch per bus: a flooded bus cannot keep the others (or stop) waiting
@@ -313,6 +312,9 @@ class CanDeviceHost:
                         break
                     idle = False
                     self.handle(name, msg)
+            # after the frames that were waiting (a heartbeat that arrived in time counts even
+            # when this host was slow to read it)
+            wait_s = self._timers(time.monotonic())
             if not idle:
                 continue
             if fds:

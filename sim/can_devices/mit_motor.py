@@ -149,7 +149,6 @@ class MitMotorEmulator(ThreadedEmulator):
         return max(0.0, self._last_frame_at + self.can_timeout_s - self._clock())
 
     def process(self, timeout: float = 0.0) -> int:
-        self.check_timers()
         handled = super().process(timeout)
         self.check_timers()
         return handled
