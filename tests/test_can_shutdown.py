@@ -438,3 +438,15 @@ def test_emulated_mit_can_timeout_drops_the_command():
     finally:
         host.shutdown()
         device.shutdown()
+
+
+def test_a_failed_activation_turns_every_drive_off_again(rig):
+    """Joint 2's drive faults while the drives are being enabled: activate raises naming it,
+    and joint 1's drive, enabled meanwhile, is turned off again and confirmed."""
+    rig.hal.configure()
+    rig.host.drives_by_joint["joint2"].inject_fault(0x2310, persistent=True)
+    with pytest.raises(HalError, match="node 2"):
+        rig.hal.activate()
+    frames = rig.spied()
+    assert (0x601, sdo_download_2(0x6040, 0)) in frames
+    assert_torque_free(rig.drives)

@@ -245,6 +245,15 @@ class CanSlaveHal(Hal):
                     format_loads(self.loads, 1.0 / self.period))
 
     def _on_activate(self) -> None:
+        """Enable every drive; if one cannot be enabled, every drive is turned off again
+        (confirmed) before the :class:`HalError` naming it."""
+        try:
+            self._enable_all()
+        except HalError:
+            self._torque_off(pre_operational=False)
+            raise
+
+    def _enable_all(self) -> None:
         for drive in self.drives:
             drive.enable()
         deadline = time.monotonic() + 1.0
