@@ -241,7 +241,8 @@ def main(argv: list[str] | None = None) -> int:
             t0 = time.monotonic_ns()
             achieved = publisher.run(float(rate), float(seconds))
             print(json.dumps({"rate": float(rate), "achieved": achieved, "t0": t0,
-                              "t1": time.monotonic_ns(), "sent": publisher.sent}), flush=True)
+                              "t1": time.monotonic_ns(), "sent": publisher.sent,
+                              "cpu_s": time.process_time()}), flush=True)
     finally:
         publisher.close()
     return 0

@@ -1,0 +1,208 @@
+"""The slave's safety figures across real processes: junk floods, and dead-man release to HOLD.
+
+Each run starts ``python -m slave --hal sim`` and ``python -m master --hal sim`` on a free
+127.0.0.1 port, waits for the engagement, then:
+
+1. **Junk floods** on ``teleop/<robot>/master/state`` from a process of its own at nice 19 (an
+   attacker's CPU is not the slave's): a window without junk (the floor), then 2,000/s,
+   10,000/s and as fast as one publisher can send, ``--flood-s`` each. Per window: the share of
+   slave cycles ENGAGED, and the rate the flooder sent. Zenoh's DROP congestion control
+   discards most of the unpaced flood on the way; the slave's status counts what it received:
+   ``received == accepted + rejected`` is checked.
+2. **Dead-man release to HOLD**: a second slave with a scripted master (``tests/peers.py``)
+   engaged, then the dead-man released ``--releases`` times; per release, the time from the
+   send of the first released message to the slave cycle that took it (which must be HOLD).
+
+Everything is repeated ``--runs`` times (default 3); the table gives the median and the
+spread (min-max) over runs, and the machine's CPU load from other processes during each run
+(``/proc/stat`` minus the run's own processes).
+
+    python bench/safety.py [--runs 3] [--flood-s 3] [--releases 20] [--json FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from common.messages import LIVE_FLAGS, Flags  # noqa: E402
+from sim.demo import free_port, wait_for_line  # noqa: E402
+from tests.peers import ScriptedMaster  # noqa: E402
+
+ENGAGED, HOLD = 1, 2  # slave.node.STATE_CODES
+RATES = (2000, 10000, 0)
+
+
+def _cpu() -> tuple[int, int]:
+    fields = [int(v) for v in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
+    return sum(fields) - fields[3] - fields[4], sum(fields)
+
+
+def _proc_cpu(pid: int) -> int:
+    try:
+        parts = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return int(parts[11]) + int(parts[12]) + int(parts[13]) + int(parts[14])
+    except (OSError, IndexError, ValueError):
+        return 0
+
+
+class Load:
+    """Foreign CPU load over a stretch of time: the machine's busy share minus the share of
+    the run's own processes (this one, the nodes, and the flooder's own CPU time)."""
+
+    def __init__(self, pids: list[int]) -> None:
+        self.pids = [os.getpid(), *pids]
+        self.busy0, self.total0 = _cpu()
+        self.own0 = sum(_proc_cpu(pid) for pid in self.pids)
+
+    def foreign(self, extra_cpu_s: float = 0.0) -> float:
+        busy1, total1 = _cpu()
+        own = sum(_proc_cpu(pid) for pid in self.pids) - self.own0
+        own += extra_cpu_s * os.sysconf("SC_CLK_TCK")
+        return max(0.0, (busy1 - self.busy0 - own) / max(1, total1 - self.total0))
+
+
+def _start(side: str, args: list[str], log: Path) -> subprocess.Popen:
+    with log.open("w") as out:
+        return subprocess.Popen([sys.executable, "-m", side, "--hal", "sim", *args], cwd=ROOT,
+                                stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+
+
+def _stop(p: subprocess.Popen) -> None:
+    if p.poll() is None:
+        p.send_signal(signal.SIGTERM)
+        try:
+            p.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+
+
+def flood_run(tmp: Path, flood_s: float) -> dict:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    slave = _start("slave", ["--listen", endpoint, "--duration", "120", "--record",
+                             str(tmp / "slave.npz")], tmp / "slave.log")
+    master = _start("master", ["--connect", endpoint, "--duration", "120"], tmp / "master.log")
+    try:
+        if not wait_for_line(tmp / "slave.log", "-> engaged", 60):
+            raise RuntimeError("no engagement: " + (tmp / "slave.log").read_text()[-2000:])
+        time.sleep(1.0)
+        load = Load([slave.pid, master.pid])
+        t_floor = time.monotonic_ns()
+        time.sleep(flood_s)
+        floor = (t_floor, time.monotonic_ns())
+        args = [str(v) for rate in RATES for v in (rate, flood_s)]
+        flooder = subprocess.run([sys.executable, "-m", "tests.peers", "junk", endpoint, *args],
+                                 cwd=ROOT, capture_output=True, text=True,
+                                 timeout=60 + 4 * flood_s, check=True)
+        windows = [json.loads(line) for line in flooder.stdout.splitlines()]
+        foreign = load.foreign(windows[-1]["cpu_s"])
+    finally:
+        _stop(master)
+        _stop(slave)
+    d = np.load(tmp / "slave.npz")
+    status = json.loads(str(d["meta_status"]))["messages"]
+
+    def engaged(t0: int, t1: int) -> float:
+        window = (d["t_ns"] >= t0) & (d["t_ns"] <= t1)
+        return float(np.mean(d["state"][window] == ENGAGED))
+
+    result = {"floor": {"engaged": engaged(*floor)}, "foreign_load": foreign,
+              "received": status["received"], "accepted": status["accepted"],
+              "rejected": status["rejected_total"],
+              "adds_up": status["received"] == status["accepted"] + status["rejected_total"],
+              "alive": slave.returncode == 0}
+    for w in windows:
+        name = f"{int(w['rate'])}/s" if w["rate"] else "max"
+        result[name] = {"engaged": engaged(w["t0"], w["t1"]), "sent_per_s": w["achieved"]}
+    return result
+
+
+def release_run(tmp: Path, releases: int) -> dict:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    peer = ScriptedMaster(endpoint, flags=Flags.ENGAGE_REQUEST).start()  # released at first
+    slave = _start("slave", ["--listen", endpoint, "--duration", "120", "--record",
+                             str(tmp / "release.npz")], tmp / "release.log")
+    marks = []
+    try:
+        if not wait_for_line(tmp / "release.log", "slave up", 60):
+            raise RuntimeError((tmp / "release.log").read_text()[-2000:])
+        # the slave hears the released master before the first press
+        peer.wait_status(lambda st: st["messages"]["accepted"] > 100, 30)
+        for _ in range(releases):
+            peer.flags = LIVE_FLAGS
+            if peer.wait_status(lambda st: st["supervisor"]["state"] == "engaged", 10) is None:
+                raise RuntimeError("no engagement")
+            time.sleep(0.3)
+            peer.flags = Flags.ENGAGE_REQUEST
+            marks.append(peer.sent[-1].seq + 1)
+            peer.wait_status(lambda st: st["supervisor"]["state"] == "idle", 10)
+    finally:
+        peer.close()
+        _stop(slave)
+    d = np.load(tmp / "release.npz")
+    sent = {m.seq: m.t_ns for m in peer.sent}
+    delays, states = [], []
+    start = d["t_ns"] + d["lateness_ns"]  # when each cycle started (its deadline + lateness)
+    for seq in marks:
+        i = int(np.flatnonzero(d["peer_seq"] >= seq)[0])
+        first = int(d["peer_seq"][i])
+        states.append(int(d["state"][i]))
+        delays.append((start[i] - sent[first]) / 1e6)
+    return {"release_to_hold_ms": delays, "hold_in_that_cycle": all(s == HOLD for s in states)}
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--runs", type=int, default=3)
+    parser.add_argument("--flood-s", type=float, default=3.0)
+    parser.add_argument("--releases", type=int, default=20)
+    parser.add_argument("--json", metavar="FILE")
+    args = parser.parse_args()
+    runs = []
+    for i in range(args.runs):
+        with tempfile.TemporaryDirectory(prefix="twoport-safety-") as tmp:
+            run = flood_run(Path(tmp), args.flood_s)
+            run |= release_run(Path(tmp), args.releases)
+        runs.append(run)
+        print(f"run {i + 1}: " + json.dumps(run, default=float), flush=True)
+
+    def spread(values: list[float], fmt: str) -> str:
+        v = np.array(values)
+        return f"{np.median(v):{fmt}} ({v.min():{fmt}}-{v.max():{fmt}})"
+
+    print(f"\n{args.runs} runs, median (min-max); floods of {args.flood_s:g} s each")
+    loads = [r["foreign_load"] * 100 for r in runs]
+    print(f"  foreign CPU load           {spread(loads, '.0f')} %")
+    for name in ("floor", "2000/s", "10000/s", "max"):
+        shares = [r[name]["engaged"] * 100 for r in runs]
+        line = f"  engaged, {name:<8}         {spread(shares, '.2f')} %"
+        if name != "floor":
+            line += f"   sent {spread([r[name]['sent_per_s'] for r in runs], ',.0f')} /s"
+        print(line)
+    print(f"  counters add up            {all(r['adds_up'] for r in runs)}; slave alive "
+          f"{all(r['alive'] for r in runs)}")
+    delays = [d for r in runs for d in r["release_to_hold_ms"]]
+    print(f"  dead-man release -> HOLD   p50 {np.median(delays):.2f} ms, p90 "
+          f"{np.percentile(delays, 90):.2f} ms, max {max(delays):.2f} ms over {len(delays)} "
+          f"releases; HOLD in the cycle that took the release: "
+          f"{all(r['hold_in_that_cycle'] for r in runs)}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(runs, indent=2, default=float))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
