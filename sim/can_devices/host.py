@@ -302,8 +302,9 @@ class CanDeviceHost:
         fds = _file_descriptors([bus for _, bus in buses])
         first = sorted(self._sync_buses)[0] if self._sync_buses else buses[0][0]
         wake_name, wake_bus = first, self.buses[first]
+        wait_s = 1.0
         while not stop.is_set():
-            idle = True
+            idle = drained = True
             for name, bus in buses:
                 # a bounded batch per bus: a flooded bus cannot keep the others (or stop) waiting
                 for _ in range(64):
@@ -312,9 +313,12 @@ class CanDeviceHost:
                         break
                     idle = False
                     self.handle(name, msg)
-            # after the frames that were waiting (a heartbeat that arrived in time counts even
-            # when this host was slow to read it)
-            wait_s = self._timers(time.monotonic())
+                else:
+                    drained = False
+            if drained:
+                # only once every frame that was waiting is handled: a heartbeat that arrived
+                # in time counts even when this host was slow to read it
+                wait_s = self._timers(time.monotonic())
             if not idle:
                 continue
             if fds:
