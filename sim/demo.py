@@ -284,8 +284,14 @@ def run_demo(duration: float = 5.0, out: Path | None = None, port: int | None = 
             procs.append(master)
             master.wait(timeout=duration + 60)
             slave.wait(timeout=duration + 60)
-        finally:
+        except BaseException:  # failed or interrupted: stop everything promptly
             stop_processes(procs)
+            raise
+        try:  # done: the device emulators (still serving) may need longer to write their record
+            stop_processes(procs, timeout_s=30.0)
+        except BaseException:
+            stop_processes(procs)
+            raise
         if slave.returncode != 0 or master.returncode != 0:
             raise RuntimeError(f"slave exited {slave.returncode}, master {master.returncode}:\n"
                                + slave_log.read_text()[-2000:] + master_log.read_text()[-2000:])

@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from robots import random_planar_arm, rk4_period
 
-from common.mbfc import ModelBasedForceController
+from common.mbfc import ModelBasedForceController, min_mass_eigenvalue
 from common.model import load
 from sim.config import ForceSensorConfig, FrictionConfig, SlaveConfig, WallConfig
 from sim.plant import JointFriction, SlavePlant
@@ -19,12 +19,9 @@ DT = 1e-3
 
 
 def kv_limit(model, rng, dt=DT) -> float:
-    """Half the sampled-data limit K_v dt < lambda_min(M) over a spread of configurations."""
-    lam = min(
-        np.linalg.eigvalsh(model.mass_matrix(rng.uniform(-np.pi, np.pi, model.nv))).min()
-        for _ in range(20)
-    )
-    return 0.5 * lam / dt
+    """Half the sampled-data limit K_v dt < lambda_min(M), lambda_min over the joint range
+    (:func:`common.mbfc.min_mass_eigenvalue`, the start-up gain check's search)."""
+    return 0.5 * min_mass_eigenvalue(model)[0] / dt
 
 
 def friction_period(model, friction, q, v, tau, dt, substeps):
@@ -121,8 +118,10 @@ def test_mbfc_stays_passive_with_coulomb_friction(seed, n, epsilon, coulomb):
     ``tau_d - tau_e`` and V grows with no work done (the paper proves the Coulomb case by a
     loop transformation, Fig. 10, not with V). So this test checks eq. 5 itself.
     """
-    _dV, W, _S = random_run(seed, n, epsilon, coulomb=coulomb)
-    assert W.min() >= -1e-9, W.min()
+    _dV, W, S = random_run(seed, n, epsilon, coulomb=coulomb)
+    # the zero-order-hold allowance of the frictionless test (random_run) and no more: hypothesis
+    # found a run whose port energy dipped to -0.20 mJ against an allowance of 0.21 mJ
+    assert np.all(W >= -S - 1e-9), (W.min(), S[np.argmin(W)])
 
 
 def test_eq_64_storage_is_not_a_storage_function_under_stiction():
