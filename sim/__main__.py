@@ -68,11 +68,29 @@ def _experiments(args: argparse.Namespace) -> int:
     return 0
 
 
+def _check_node_gains(config_path: str | None) -> None:
+    """MBFC's gain check for the node config the demo's slave will run (ConfigError)."""
+    from common import model as robot_model
+    from common.config import load_node_config
+    from common.mbfc import check_gains
+
+    node, _ = load_node_config(config_path)
+    if node.mbfc:
+        c = node.control
+        check_gains(robot_model.load(node.robot), c.kv, c.period, robot=node.robot,
+                    epsilon=c.epsilon)
+
+
 def _demo(args: argparse.Namespace) -> int:
     from sim import demo, experiments
 
     if not 0.5 <= args.duration <= 600:
         print("error: --duration must be in [0.5, 600] s", file=sys.stderr)
+        return 2
+    try:  # the slave would refuse them at start: say so before starting anything
+        _check_node_gains(args.config)
+    except ConfigError as exc:
+        print(f"error: {exc}", file=sys.stderr)
         return 2
     if args.slave_hal == "can":
         from common.can import netns

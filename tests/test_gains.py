@@ -230,3 +230,21 @@ def test_a_node_that_refuses_its_gains_exits_2_without_a_traceback():
     assert result.returncode == 2, result.stderr
     assert "Traceback" not in result.stderr
     assert "error: control.kv: robot paper_2dof: refused by the gain check" in result.stderr
+
+
+@pytest.mark.parametrize("command", [["-m", "slave", "--hal", "sim", "--listen"],
+                                     ["-m", "sim", "demo", "--out", "OUT", "--duration", "1"]],
+                         ids=["slave", "demo"])
+def test_slave_and_demo_refuse_a_gain_above_the_bound_with_status_2(tmp_path, command):
+    from sim.demo import free_port
+
+    config = tmp_path / "kv.toml"
+    config.write_text("[control]\nkv = 200\n")
+    args = [a.replace("OUT", str(tmp_path / "out")) for a in command]
+    if args[-1] == "--listen":
+        args.append(f"tcp/127.0.0.1:{free_port()}")
+    result = subprocess.run([sys.executable, *args, "--config", str(config)], cwd=ROOT,
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == 2, result.stderr
+    assert "Traceback" not in result.stderr
+    assert "robot paper_2dof" in result.stderr and "Largest admissible kv" in result.stderr
