@@ -248,3 +248,35 @@ def test_slave_and_demo_refuse_a_gain_above_the_bound_with_status_2(tmp_path, co
     assert result.returncode == 2, result.stderr
     assert "Traceback" not in result.stderr
     assert "robot paper_2dof" in result.stderr and "Largest admissible kv" in result.stderr
+
+
+def test_unbounded_joints_are_sampled_sensibly(caplog):
+    """A prismatic joint without finite limits: a window, with a warning naming the joint; a
+    revolute joint of more than a turn: one turn (M is 2 pi-periodic in it)."""
+    arm = pin.Model()  # a turntable carrying a slide: M = [[I + m x^2, 0], [0, m]]
+    turn = arm.addJoint(0, pin.JointModelRZ(), pin.SE3.Identity(), "turn")
+    slide = arm.addJoint(turn, pin.JointModelPX(), pin.SE3.Identity(), "slide")
+    arm.appendBodyToJoint(slide, pin.Inertia(0.5, np.zeros(3), np.diag([1e-3] * 3)),
+                          pin.SE3.Identity())
+    arm.lowerPositionLimit = np.array([-3.0, -np.inf])
+    arm.upperPositionLimit = np.array([3.0, np.inf])
+    arm.addFrame(pin.Frame("tool", slide, 0, pin.SE3.Identity(), pin.FrameType.OP_FRAME))
+    with caplog.at_level(logging.WARNING, logger="common.mbfc"):
+        lam, where = min_mass_eigenvalue(RobotModel(arm, "tool", source="turntable"))
+    assert lam == pytest.approx(1e-3, rel=1e-6)  # I_zz of the slide's body, at x = 0
+    assert abs(where[1]) < 1e-3
+    assert any("slide" in r.getMessage() and "no finite limits" in r.getMessage()
+               for r in caplog.records)
+    wide = load_urdf_text(planar_arm_urdf([1.0, 1.0], [0.3, 0.3], [0.5, 0.5], [0.01, 0.01])
+                          .replace('lower="-6" upper="6"', 'lower="-1e9" upper="1e9"'))
+    lam, where = min_mass_eigenvalue(wide)
+    assert np.all(np.abs(where) <= 2 * np.pi)
+    q2 = np.linspace(-np.pi, np.pi, 4001)
+    dense = min(np.linalg.eigvalsh(wide.mass_matrix(np.array([0.0, x])))[0] for x in q2)
+    assert lam == pytest.approx(dense, rel=1e-6)
+
+
+def test_shipped_and_sample_robots_hold_only_their_first_joint():
+    assert robot_model.load("paper_2dof").mass_matrix_ignores().tolist() == [True, False]
+    sample = RobotModel(pin.buildSampleModelManipulator(), source="sample")
+    assert sample.mass_matrix_ignores().tolist() == [True] + [False] * 5
