@@ -11,14 +11,23 @@ service that runs until it is stopped, exits 0.
 
 from __future__ import annotations
 
-import argparse
-import logging
-import sys
-import time
-from pathlib import Path
+import signal
 
-from common.process import Interrupted, raise_on_stop_signals
-from sim.config import ConfigError, load_config
+# Run as a program, a stop signal that comes while the modules load is kept and acted on as
+# soon as main() has its handlers (which gives each command its own exit status).
+EARLY_SIGNALS: list[int] = []
+if __name__ == "__main__":
+    for _sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(_sig, lambda signum, _frame: EARLY_SIGNALS.append(signum))
+
+import argparse  # noqa: E402
+import logging  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+from common.process import Interrupted, raise_on_stop_signals  # noqa: E402
+from sim.config import ConfigError, load_config  # noqa: E402
 
 JOB_EXIT = """exit status:
   0    done, outputs written
@@ -279,6 +288,8 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     raise_on_stop_signals()  # can-devices takes the signals over once its devices are up
     try:
+        if EARLY_SIGNALS:  # one came while loading: deliver it again, to the handler now
+            signal.raise_signal(EARLY_SIGNALS[0])
         return args.func(args)
     except Interrupted as exc:
         if args.func is _can_devices:  # a service asked to stop: its normal end

@@ -256,3 +256,13 @@ def test_demo_with_the_slave_on_can_stops_inside_its_private_namespace(tmp_path,
     c.wait_for_children(4)  # the demo in the namespace, can-devices, slave, master
     time.sleep(1.0)
     check_clean_stop(c, signal.SIGINT, False, 130)
+
+
+@pytest.mark.parametrize("delay", [0.05, 0.3])
+def test_sim_signal_while_the_modules_load_is_acted_on_once_running(tmp_path, commands, delay):
+    """A Ctrl-C straight after the start (while Python imports numpy, pinocchio, zenoh) is kept
+    and gives the same clean stop, not a KeyboardInterrupt traceback."""
+    c = Command(["-m", "sim", "experiments", "--out", str(tmp_path / "out")], tmp_path)
+    commands.append(c)
+    time.sleep(delay)
+    check_clean_stop(c, signal.SIGINT, False, 130)
