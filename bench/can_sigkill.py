@@ -1,11 +1,15 @@
 """Time from SIGKILL of the slave process to torque-free CiA 402 drives, across processes.
 
-``python bench/can_sigkill.py [--runs 20] [--realtime] [--hardware FILE] [--json FILE]`` (as
-root: it runs in a private network namespace, made with ``unshare -n`` when it is not in one
-already). ``--realtime`` runs the slave's loop SCHED_FIFO 50, as on the robot: on a shared
-machine without it, the slave's loop can stall for longer than the heartbeat consumer time
-while the master process starts, and the drives then (rightly) disable themselves before the
-kill; such a run is reported and counted, not measured.
+``python bench/can_sigkill.py [--runs 20] [--consumer-ms 80] [--realtime] [--hardware FILE]
+[--json FILE]`` (as root: it runs in a private network namespace, made with ``unshare -n`` when
+it is not in one already). The hardware file (``sim/hardware/paper_2dof_udp.toml``) is used
+with its ``[heartbeat] consumer_time_ms`` set to ``--consumer-ms``.
+
+On a shared machine the slave's loop (Python, not real time) can stall for longer than the
+consumer time, typically while the master process starts; the drives then (rightly) disable
+themselves before the kill, and such a run is reported and counted, not measured.
+``--realtime`` runs the slave's loop SCHED_FIFO 50, as on the robot (on 2 CPUs it starves the
+emulators instead, which then miss replies).
 
 Each run starts ``python -m sim can-devices`` (the emulated drives and F/T sensor on
 ``udp_multicast``), ``python -m slave --hal can`` and ``python -m master --hal sim`` (the
@@ -28,6 +32,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import signal
 import statistics
 import struct
@@ -69,6 +74,21 @@ def _sdo_upload(bus, node: int, index: int, timeout: float = 0.5) -> int | None:
             if msg.data[1] | msg.data[2] << 8 == index:
                 return struct.unpack_from("<I", bytes(msg.data), 4)[0]
     return None
+
+
+def with_consumer_time(hardware: Path, consumer_ms: int, out: Path) -> Path:
+    """A copy of ``hardware`` with ``[heartbeat] consumer_time_ms = consumer_ms``."""
+    text = hardware.read_text()
+    if re.search(r"^consumer_time_ms\s*=", text, flags=re.M):
+        text = re.sub(r"^consumer_time_ms\s*=.*$", f"consumer_time_ms = {consumer_ms}", text,
+                      flags=re.M)
+    elif re.search(r"^\[heartbeat\]", text, flags=re.M):
+        text = re.sub(r"^\[heartbeat\]\s*$", f"[heartbeat]\nconsumer_time_ms = {consumer_ms}",
+                      text, flags=re.M)
+    else:
+        text += f"\n[heartbeat]\nconsumer_time_ms = {consumer_ms}\n"
+    out.write_text(text)
+    return out
 
 
 def measure_once(hardware: Path, tmp: Path, port: int, realtime: bool = False) -> dict:
@@ -216,6 +236,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--runs", type=int, default=20)
     parser.add_argument("--hardware", default=str(HW_UDP), help="udp_multicast hardware file")
     parser.add_argument("--json", help="write every run's figures to this file")
+    parser.add_argument("--consumer-ms", type=int, default=80,
+                        help="the drives' heartbeat consumer time for the runs (ms)")
     parser.add_argument("--realtime", action="store_true",
                         help="run the slave's loop SCHED_FIFO 50 (module docstring)")
     args = parser.parse_args(argv)
@@ -234,7 +256,9 @@ def main(argv: list[str] | None = None) -> int:
     runs = []
     for i in range(args.runs):
         with tempfile.TemporaryDirectory(prefix="twoport-sigkill-") as tmp:
-            run = measure_once(Path(args.hardware), Path(tmp), 7600 + i % 50, args.realtime)
+            hardware = with_consumer_time(Path(args.hardware), args.consumer_ms,
+                                          Path(tmp) / "hardware.toml")
+            run = measure_once(hardware, Path(tmp), 7600 + i % 50, args.realtime)
         runs.append(run)
         print(f"run {i + 1}: " + json.dumps(run), flush=True)
     print(summarize(runs))

@@ -186,13 +186,23 @@ def test_sigkill_of_the_slave_on_can_leaves_the_drives_torque_free_within_the_he
     """SIGKILL of ``python -m slave --hal can`` (against ``python -m sim can-devices``, coupled
     by ``python -m master --hal sim``) while the drives apply torque: nothing of the slave runs
     any more, yet each drive sends EMCY 0x8130 and is SWITCH_ON_DISABLED with torque actual 0
-    by SDO, one heartbeat consumer time (80 ms in the udp file) after the last heartbeat.
-    (``bench/can_sigkill.py``, whose one run this is, measures the distribution.)"""
+    by SDO, one heartbeat consumer time (80 ms here) after the last heartbeat.
+    (``bench/can_sigkill.py`` measures the distribution.) On this shared machine a run may
+    not engage at all, because the slave's loop, not real time, stalled past 80 ms first and
+    the drives disabled themselves (the watchdog too); up to three runs are made for one that
+    engaged, and every run that engaged must be torque-free."""
     out = tmp_path / "sigkill.json"
-    result = run_in_namespace(tmp_path, f"{sys.executable} bench/can_sigkill.py --runs 1 "
-                                        f"--json {out}\n")
+    result = run_in_namespace(tmp_path, f"{sys.executable} bench/can_sigkill.py --runs 3 "
+                                        f"--consumer-ms 80 --json {out}\n")
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
-    (run,) = json.loads(out.read_text())
+    runs = json.loads(out.read_text())
+    engaged = [r for r in runs if "not_engaged" not in r]
+    assert engaged, runs
+    for run in engaged:
+        _check_sigkill_run(run)
+
+
+def _check_sigkill_run(run: dict) -> None:
     assert run["torque_free"], run
     assert all(v != 0 for v in run["torque_before_permille"].values())  # torque was on
     for node, after in run["after"].items():
