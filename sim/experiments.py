@@ -233,10 +233,11 @@ def _run(config, spec, plant, io, slave_model, period, period_ns, n_ticks, m2s_r
         else:
             tau = tau_d
             tau_d_port = tau_d
-        if not math.isfinite(float(tau.sum())):  # NaN or inf: the run has diverged
+        if not math.isfinite(float(tau.sum()) + float(tau_d_port.sum())):  # NaN or inf
             raise RunFailed(
-                f"run {spec.describe()}: non-finite torque command {tau.tolist()} at "
-                f"t = {k * period:.4f} s (joint state q = {q.tolist()}, v = {v.tolist()}); "
+                f"run {spec.describe()}: non-finite torque at t = {k * period:.4f} s: "
+                f"command {tau.tolist()}, desired torque through the port "
+                f"{tau_d_port.tolist()} (joint state q = {q.tolist()}, v = {v.tolist()}); "
                 f"the controller diverged -- with MBFC check K_v dt < lambda_min(M) "
                 f"(common.mbfc.check_gains) and the torque limits"
             )

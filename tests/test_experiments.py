@@ -185,10 +185,11 @@ def test_matrix_refuses_a_gain_above_mbfcs_bound_before_running():
     assert len(experiments.run_matrix(without_mbfc)) == 1  # K_v unused: nothing to refuse
 
 
+@pytest.mark.filterwarnings("ignore:overflow:RuntimeWarning", "ignore:invalid:RuntimeWarning")
 def test_a_diverging_run_raises_run_failed_instead_of_reporting_nan(monkeypatch):
     monkeypatch.setattr(experiments, "check_experiment_gains", lambda config: None)
     config = load_config()
     config = dataclasses.replace(config, duration=1.0,
                                  control=dataclasses.replace(config.control, kv=1000.0))
-    with pytest.raises(experiments.RunFailed, match="non-finite torque command"):
+    with pytest.raises(experiments.RunFailed, match="non-finite torque at t ="):
         experiments.run_one(config, experiments.RunSpec("position-position", True, "aluminum"))

@@ -201,7 +201,7 @@ def test_experiments_exit_non_zero_when_a_run_goes_non_finite(tmp_path, jobs):
         cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert result.returncode == 1, result.stdout + result.stderr
     assert "Traceback" not in result.stderr
-    assert "non-finite torque command" in result.stderr
+    assert "non-finite torque at t =" in result.stderr
     assert "MBFC on" in result.stderr
     assert "nan" not in result.stdout.lower()  # no table of NaN
     assert not (tmp_path / "out" / "summary.json").exists()
