@@ -238,6 +238,11 @@ class CanSlaveHal(Hal):
                     base_id=ft.base_id, calibration_index=ft.calibration), self.buses[ft.bus])
                 self.sensor.configure(self.configure_timeout_s)
         except (HalError, ValueError, can.CanError) as exc:
+            for drive in self.drives:  # configured so far: detach them (none is enabled)
+                close = getattr(drive, "close", None)
+                if close is not None:
+                    close()
+            self.drives, self._drive_buses, self.sensor, self._sync_buses = [], [], None, []
             self._close_buses()
             raise HalError(f"CAN HAL: {exc}") from exc
         logger.info("CAN HAL configured: %d drives, %s\n%s", len(self.drives),
