@@ -132,11 +132,13 @@ def build_parser(side: str) -> argparse.ArgumentParser:
 
 
 def run(side: str, node_class, argv: list[str] | None = None, add_arguments=None,
-        hal_arguments=None) -> int:
+        hal_arguments=None, early_signals: list[int] | None = None) -> int:
     """Parse ``argv``, build the HAL and the link, run ``node_class`` at the loop rate.
 
     ``add_arguments(parser)`` adds side-specific options; ``hal_arguments(args)`` gives the
-    extra keyword arguments of the HAL backend chosen with ``--hal``.
+    extra keyword arguments of the HAL backend chosen with ``--hal``; ``early_signals`` are
+    stop signals that came while the program's modules loaded, acted on as soon as the
+    handlers are in place (a stop during start-up).
     """
     parser = build_parser(side)
     if add_arguments is not None:
@@ -159,6 +161,8 @@ def run(side: str, node_class, argv: list[str] | None = None, add_arguments=None
     for sig in STOP_SIGNALS:
         signal.signal(sig, on_signal)
     try:
+        if early_signals:
+            signal.raise_signal(early_signals[0])
         return _run(side, node_class, parser, args, hal_arguments, phase)
     except Interrupted as exc:
         logger.info("%s: stopped during start-up", exc)

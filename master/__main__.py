@@ -2,8 +2,17 @@
 
 from __future__ import annotations
 
-from common.process import run
-from master.node import MasterNode
+import signal
+
+# A stop signal that comes while the modules load (numpy, Pinocchio, Zenoh: ~0.3 s) is kept and
+# acted on once run() has its handlers: a clean stop, never a KeyboardInterrupt traceback.
+EARLY_SIGNALS: list[int] = []
+if __name__ == "__main__":
+    for _sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(_sig, lambda signum, _frame: EARLY_SIGNALS.append(signum))
+
+from common.process import run  # noqa: E402
+from master.node import MasterNode  # noqa: E402
 
 
 def add_arguments(parser) -> None:
@@ -15,7 +24,7 @@ def hal_arguments(args) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    return run("master", MasterNode, argv, add_arguments, hal_arguments)
+    return run("master", MasterNode, argv, add_arguments, hal_arguments, EARLY_SIGNALS)
 
 
 if __name__ == "__main__":

@@ -266,3 +266,16 @@ def test_sim_signal_while_the_modules_load_is_acted_on_once_running(tmp_path, co
     commands.append(c)
     time.sleep(delay)
     check_clean_stop(c, signal.SIGINT, False, 130)
+
+
+@pytest.mark.parametrize("side", ["slave", "master"])
+@pytest.mark.parametrize("delay", [0.05, 0.3])
+def test_node_signal_while_the_modules_load_stops_with_status_0(tmp_path, commands, side,
+                                                                delay):
+    """The same for ``python -m slave`` and ``python -m master``: kept while loading, then a
+    stop during start-up (status 0, no traceback)."""
+    flag = "--listen" if side == "slave" else "--connect"
+    c = Command(["-m", side, "--hal", "sim", flag, f"tcp/127.0.0.1:{free_port()}"], tmp_path)
+    commands.append(c)
+    time.sleep(delay)
+    check_clean_stop(c, signal.SIGINT, False, 0)
