@@ -142,12 +142,17 @@ def release_run(tmp: Path, releases: int) -> dict:
         # the slave hears the released master before the first press
         peer.wait_status(lambda st: st["messages"]["accepted"] > 100, 30)
         for _ in range(releases):
-            peer.flags = LIVE_FLAGS
-            if peer.wait_status(lambda st: st["supervisor"]["state"] == "engaged", 10) is None:
-                raise RuntimeError("no engagement")
+            for _attempt in range(5):  # a HOLD for another reason needs a new press
+                peer.flags = LIVE_FLAGS
+                if peer.wait_status(lambda st: st["supervisor"]["state"] == "engaged", 2):
+                    break
+                peer.flags = Flags.ENGAGE_REQUEST
+                time.sleep(0.05)
+            else:
+                raise RuntimeError("no engagement after five presses")
             time.sleep(0.3)
+            marks.append(len(peer.sent))  # the first message sent after this is released
             peer.flags = Flags.ENGAGE_REQUEST
-            marks.append(peer.sent[-1].seq + 1)
             peer.wait_status(lambda st: st["supervisor"]["state"] == "idle", 10)
     finally:
         peer.close()
@@ -156,7 +161,8 @@ def release_run(tmp: Path, releases: int) -> dict:
     sent = {m.seq: m.t_ns for m in peer.sent}
     delays, states = [], []
     start = d["t_ns"] + d["lateness_ns"]  # when each cycle started (its deadline + lateness)
-    for seq in marks:
+    for mark in marks:  # the first released message at or after the switch
+        seq = next(m.seq for m in peer.sent[mark:] if m.flags == Flags.ENGAGE_REQUEST)
         i = int(np.flatnonzero(d["peer_seq"] >= seq)[0])
         first = int(d["peer_seq"][i])
         states.append(int(d["state"][i]))

@@ -462,7 +462,12 @@ class Link:
                 congestion_control=zenoh.CongestionControl.DROP,
             )
             self._entities.append(self._status_publisher)
-            self._entities.append(session.declare_subscriber(keys.state(peer), self._on_peer_state))
+            # The state callback runs on the Zenoh thread of the link that received the sample
+            # (indirect=False), not on one Python thread fed by a queue shared by every link: a
+            # flood on one link then backs up on that link (TCP back-pressure, congestion DROP
+            # at its sender) instead of queueing the peer's valid messages behind it.
+            self._entities.append(session.declare_subscriber(
+                keys.state(peer), zenoh.handlers.Callback(self._on_peer_state, indirect=False)))
             self._entities.append(
                 session.declare_subscriber(keys.status(peer), self._on_peer_status)
             )

@@ -59,8 +59,8 @@ def test_deadman_engagement_needs_both_flags_a_fresh_press_and_a_handle_at_rest(
         peer.xdot = (0.0, 0.0)  # at rest: engages
         assert peer.wait_status(lambda st: st["supervisor"]["state"] == "engaged", 5.0)
         time.sleep(0.5)
+        mark = len(peer.sent)
         peer.flags = Flags.ENGAGE_REQUEST  # the operator lets go of the dead-man
-        released_seq = peer.sent[-1].seq + 1
         assert peer.wait_status(lambda st: st["supervisor"]["state"] == "idle", 5.0)
         peer.flags = LIVE_FLAGS  # pressed again after the torque-off: engages again
         assert peer.wait_status(lambda st: st["supervisor"]["state"] == "engaged", 5.0)
@@ -68,6 +68,7 @@ def test_deadman_engagement_needs_both_flags_a_fresh_press_and_a_handle_at_rest(
         peer.close()
     assert s.stop()[0] == 0
     d = s.data()
+    released_seq = next(m.seq for m in peer.sent[mark:] if m.flags == Flags.ENGAGE_REQUEST)
     state, t_hold = state_at(d, released_seq)
     assert state == HOLD  # in the very cycle that took the first released message
     t_release = next(m.t_ns for m in peer.sent if m.seq == released_seq)
