@@ -138,6 +138,8 @@ class SupervisorConfig:
     late_hold_ms: float = 10.0  # a cycle this late puts the slave in HOLD (ms)
     clean_before_engage_ms: float = 100.0  # live input needed before (re)engaging (ms)
     max_round_trip_ms: float = 100.0  # a peer message must echo ours sent this recently (ms)
+    max_delay_excess_ms: float = 50.0  # ... and take at most this much longer than the
+    # fastest of its stream (t_receive - t_ns above its minimum: queueing) (ms)
     engage_max_speed: float = 0.01  # master handle speed above which no engagement (m/s)
     stream_window_ms: float = 500.0  # a second peer stream heard this recently: conflict (ms)
     status_rate_hz: float = 20.0  # rate of the status message (Hz)
@@ -153,6 +155,7 @@ class SupervisorConfig:
         check(self.clean_before_engage_ms >= 0, f"{key}.clean_before_engage_ms", "must be >= 0")
         check(0 < self.status_rate_hz <= 200, f"{key}.status_rate_hz", "must be in (0, 200]")
         check(self.max_round_trip_ms > 0, f"{key}.max_round_trip_ms", "must be > 0")
+        check(self.max_delay_excess_ms > 0, f"{key}.max_delay_excess_ms", "must be > 0")
         check(self.engage_max_speed > 0, f"{key}.engage_max_speed", "must be > 0")
         check(self.stream_window_ms > 0, f"{key}.stream_window_ms", "must be > 0")
 

@@ -4,8 +4,9 @@
 callback, so every peer sample is validated before the newest-only mailbox (a flood of invalid
 bytes cannot push out a valid message), and each cycle takes the newest accepted message. It
 measures the round-trip time from the echo fields (and, on one host, the one-way latency from
-the send timestamp), tells how old the newest message provably is by the node's own clock
-(:meth:`PeerInput.round_trip_age_ns`), and reports a second peer stream
+the send timestamp), tells how old the newest message is by the node's own clock
+(:meth:`PeerInput.round_trip_age_ns` from the echo, :meth:`PeerInput.delay_excess_ns` from
+the peer's send times), and reports a second peer stream
 (:meth:`PeerInput.conflict`). :class:`NodeBase` holds the node's stream id, the loop statistics
 cache, the status cadence and the shutdown that turns the torque off.
 """
@@ -40,6 +41,10 @@ class PeerInput:
         self._rtt_ns = np.zeros(history, dtype=np.int64)
         self.rtt_count = 0
         self.taken = 0
+        self._delay_floor_ns: int | None = None  # least (t_rx - t_ns) of the stream, drifting
+        self._delay_floor_at_ns = 0
+        self._delay_stream: int | None = None
+        self.delay_excess = 0  # of the newest taken message (ns)
 
     def poll(self) -> tuple[int, int]:
         """Take the newest accepted message, if any. Returns (one-way ns, RTT ns), -1 where
@@ -58,12 +63,34 @@ class PeerInput:
             return -1, -1
         self.newest, self.newest_t_receive_ns = msg, t_rx
         self.taken += 1
+        self._track_delay(msg, t_rx)
         rtt = round_trip_time_ns(msg, t_rx)
         if rtt is None or rtt < 0:
             return t_rx - msg.t_ns, -1
         self._rtt_ns[self.rtt_count % self._rtt_ns.size] = rtt
         self.rtt_count += 1
         return t_rx - msg.t_ns, rtt
+
+    DELAY_FLOOR_RISE = 1e-3  # the floor may rise 1 ms per second: clock drift, a new route
+
+    def _track_delay(self, msg: StateMessage, t_rx: int) -> None:
+        """The delay of ``msg`` above the least seen on its stream: clock offset and the
+        fastest path cancel, what remains is queueing. The floor is the running minimum of
+        ``t_rx - t_ns``, allowed to rise by ``DELAY_FLOOR_RISE`` (clocks drift by ppm)."""
+        delay = t_rx - msg.t_ns
+        floor = self._delay_floor_ns
+        if floor is None or msg.stream_id != self._delay_stream:
+            self._delay_stream, floor = msg.stream_id, delay
+        else:
+            floor = min(delay, floor + round((t_rx - self._delay_floor_at_ns)
+                                             * self.DELAY_FLOOR_RISE))
+        self._delay_floor_ns, self._delay_floor_at_ns = floor, t_rx
+        self.delay_excess = delay - floor
+
+    def delay_excess_ns(self) -> int:
+        """How much longer than the stream's fastest message the newest one took (ns): a
+        message queued during an outage shows the outage, whatever its echo says."""
+        return self.delay_excess
 
     def age_ns(self, now_ns: int) -> int | None:
         """Time since the newest taken message arrived, ``None`` before the first one."""
@@ -73,9 +100,10 @@ class PeerInput:
     def round_trip_age_ns(self, now_ns: int) -> int | None:
         """``now - echo_t_ns`` of the newest message: its echo names one of our own messages,
         so the peer sent it after that time of our clock. An upper bound of its age that no
-        queueing can fake; ``None`` without an echo or with an echo from our future."""
+        queueing can fake; ``None`` without an echo; negative for an echo from our future
+        (impossible: treat as stale)."""
         msg = self.newest
-        if msg is None or msg.echo_seq == NO_ECHO or msg.echo_t_ns > now_ns:
+        if msg is None or msg.echo_seq == NO_ECHO:
             return None
         return now_ns - msg.echo_t_ns
 

@@ -8,9 +8,10 @@ master itself clears the request for ``REREQUEST_GAP_S`` whenever the slave has 
 ``ENGAGED`` for ``REREQUEST_AFTER_S`` while asked.
 
 The master couples only while its own dead-man is held and the slave reports ``ENGAGED`` in
-fresh messages of one slave stream: fresh means arrived within ``hold_after_ms`` *and* echoing
-a master message sent within ``max_round_trip_ms`` of the master's own clock, so a burst of
-slave messages queued during an outage never couples it. The slave decides engagement (it owns
+fresh messages of one slave stream: fresh means arrived within ``hold_after_ms``, echoing (if
+anything) a master message sent within ``max_round_trip_ms`` of the master's own clock, and at
+most ``max_delay_excess_ms`` later than the fastest slave message, so a burst of slave messages
+queued during an outage never couples it. The slave decides engagement (it owns
 the robot) and reports its pose in the master's frame, so the master half engages with zero
 origins. Its coupling force ramps from 0 over ``engage_ramp_s``
 like the slave's. Its lighter supervisor watches the slave's messages: after ``hold_after_ms``
@@ -66,6 +67,7 @@ class MasterNode(NodeBase):
         self._hold_ns = round(s.hold_after_ms * 1e6)
         self._off_ns = round(s.torque_off_after_ms * 1e6)
         self._round_trip_ns = round(s.max_round_trip_ms * 1e6)
+        self._delay_excess_ns = round(s.max_delay_excess_ms * 1e6)
         self.always_held = bool(getattr(hal, "deadman_always_held", False))
         if self.always_held:
             logger.warning("dead-man switch ALWAYS HELD (opt-in of the master HAL): nothing "
@@ -111,8 +113,9 @@ class MasterNode(NodeBase):
         age = math.inf if age is None else age
         round_trip = peer.round_trip_age_ns(t_start)
         conflict = peer.conflict(t_start)
-        fresh = (age <= self._hold_ns and round_trip is not None
-                 and round_trip <= self._round_trip_ns and not conflict)
+        fresh = (age <= self._hold_ns and not conflict
+                 and (round_trip is None or 0 <= round_trip <= self._round_trip_ns)
+                 and peer.delay_excess <= self._delay_excess_ns)
         slave_engaged = fresh and slave.mode is Mode.ENGAGED
         if hasattr(hal, "observe_remote"):  # what the (simulated) operator sees
             hal.observe_remote(np.array(slave.force) if fresh else None, present=fresh,

@@ -157,6 +157,7 @@ class SlaveNode(NodeBase):
             view = MasterView(
                 age_ns=t_start - peer.newest_t_receive_ns,
                 round_trip_age_ns=peer.round_trip_age_ns(t_start),
+                delay_excess_ns=peer.delay_excess,
                 live_flags=master.flags & LIVE_FLAGS == LIVE_FLAGS,
                 speed=float(np.sqrt(np.dot(xdot, xdot))),
                 releases=peer.receiver.released, stream_id=peer.receiver.stream_id,

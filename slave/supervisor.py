@@ -2,9 +2,11 @@
 
 Pure: every input, time included, is passed in, so the same object runs in the 1 kHz node and in
 tests. The master input of each cycle is summarised in a :class:`MasterView`. A master message
-is *fresh* when it arrived within ``hold_after_ms`` and echoes a slave message sent within
-``max_round_trip_ms`` (freshness by the slave's own clock, so a burst of messages queued during
-an outage is stale however recently it arrived). It is *live* when it is fresh, no second
+is *fresh* when it arrived within ``hold_after_ms``, echoes (if it echoes anything) a slave
+message sent within ``max_round_trip_ms`` of the slave's clock, and took at most
+``max_delay_excess_ms`` longer than the fastest message of its stream (``t_receive - t_ns``
+above its minimum): a burst of messages queued during an outage is stale however recently it
+arrived. It is *live* when it is fresh, no second
 master stream is heard (no conflict), and it carries both ``DEADMAN`` and ``ENGAGE_REQUEST``.
 
 States (:class:`SupervisorState`) and the rules between them:
@@ -88,6 +90,7 @@ class MasterView:
 
     age_ns: int | None = None  # since the newest accepted master message arrived; None: none
     round_trip_age_ns: int | None = None  # now - its echo_t_ns (our own send time); None: no echo
+    delay_excess_ns: int = 0  # its delay above the least of its stream (queueing, ns)
     live_flags: bool = False  # that message carries DEADMAN and ENGAGE_REQUEST
     speed: float = math.inf  # |xdot| of the master handle in that message (m/s)
     releases: int = 0  # accepted messages without both flags so far (Receiver.released)
@@ -113,6 +116,7 @@ class SlaveSupervisor:
         self._armed = False
         self.conflict = ""
         self._round_trip_ns = round(config.max_round_trip_ms * 1e6)
+        self._delay_excess_ns = round(config.max_delay_excess_ms * 1e6)
         self._hold_ns = round(config.hold_after_ms * 1e6)
         self._off_ns = round(config.torque_off_after_ms * 1e6)
         self._late_ns = round(config.late_hold_ms * 1e6)
@@ -159,8 +163,9 @@ class SlaveSupervisor:
         elif master.releases != self._releases:
             self._releases, self._armed, released = master.releases, True, True
         arrived = master.age_ns is not None and master.age_ns <= self._hold_ns
-        echoed = (master.round_trip_age_ns is not None
-                  and 0 <= master.round_trip_age_ns <= self._round_trip_ns)
+        echoed = (master.round_trip_age_ns is None  # no echo yet: the delay check alone
+                  or 0 <= master.round_trip_age_ns <= self._round_trip_ns)
+        echoed = echoed and master.delay_excess_ns <= self._delay_excess_ns
         fresh = arrived and echoed
         live = fresh and not master.conflict and master.live_flags
         late = lateness_ns > self._late_ns
@@ -185,7 +190,8 @@ class SlaveSupervisor:
                          f"no valid master message for {c.hold_after_ms:g} ms")
             elif not echoed:
                 self._go(t_ns, SupervisorState.HOLD,
-                         f"master messages stale: round trip over {c.max_round_trip_ms:g} ms")
+                         f"master messages stale: round trip over {c.max_round_trip_ms:g} ms "
+                         f"or {c.max_delay_excess_ms:g} ms late")
             elif released or not master.live_flags:
                 self._go(t_ns, SupervisorState.HOLD, "dead-man released")
         elif self.state is SupervisorState.HOLD:

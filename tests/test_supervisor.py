@@ -28,7 +28,7 @@ class Master:
         self.releases = 0
         self.speed = 0.0
         self.age_ns = 0
-        self.round_trip_ns = 2 * MS
+        self.round_trip_ns: int | None = 2 * MS
         self.conflict = ""
 
     def press(self) -> None:
@@ -133,8 +133,15 @@ def test_stale_by_echo_holds_however_recent_the_arrival() -> None:
     run.cycles(master, 2)
     master.press()
     assert set(run.cycles(master, 300)) <= {HOLD, IDLE}  # never engaged on stale input
-    master.round_trip_ns = None  # no echo at all is never fresh either
-    assert ENGAGED not in run.cycles(master, 300)
+
+
+def test_a_message_delayed_by_queueing_is_stale_even_without_an_echo() -> None:
+    run, master = engaged_run()
+    master.round_trip_ns = None  # a master that echoes nothing: its send times still tell
+    assert run.cycles(master, 5) == [ENGAGED] * 5
+    view = dataclasses.replace(master.view(), delay_excess_ns=400 * MS)  # queued 0.4 s
+    run.t += MS
+    assert run.sup.update(run.t, view) is HOLD
 
 
 def test_no_engagement_onto_a_moving_handle() -> None:
