@@ -715,7 +715,7 @@ class DriveReading:
     torque_Nm: float  # joint torque from torque actual 0x6077 (NaN before the first TPDO2)
     statusword: int  # 0x6041 as received (0 before the first TPDO1)
     state: PowerState  # decoded statusword (UNKNOWN before the first TPDO1)
-    fresh: bool  # TPDO1 and TPDO2 both arrived since the previous reading()
+    fresh: bool  # TPDO1 and TPDO2 both answered the last SYNC (since the previous reading())
     emcy: EmcyRecord | None  # the last EMCY received, if any (code 0 = error reset)
     nmt_state: NmtState  # from the last boot-up/heartbeat, or what the driver commanded
 
@@ -784,6 +784,7 @@ class Cia402Drive:
         self._velocity_units: int | None = None
         self._torque_permille: int | None = None
         self._digital_inputs: int | None = None
+        self._digital_inputs_sync = 0  # the SYNC the last fresh TPDO3 answered
         # per TPDO number: arrived after the last SYNC (a sample of it), seen at all since the
         # last SYNC, and "the next one answers the previous SYNC" (sync_sent)
         self._new = {1: False, 2: False, 3: False}
@@ -1188,6 +1189,13 @@ class Cia402Drive:
         """0x60FD digital inputs of the last fresh TPDO3 (None before one, or not mapped)."""
         return self._digital_inputs
 
+    @property
+    def digital_inputs_age(self) -> int | None:
+        """SYNCs since the SYNC the last fresh TPDO3 answered (0: this one); None before one."""
+        if self._digital_inputs is None:
+            return None
+        return self._syncs - self._digital_inputs_sync
+
     def pre_operational_frame(self) -> can.Message:
         """NMT enter pre-operational for this node: it stops applying (and sending) PDOs."""
         self._nmt_state = NmtState.PRE_OPERATIONAL
@@ -1333,6 +1341,7 @@ class Cia402Drive:
         self.counters.tpdo3 += 1
         if self._tpdo_is_fresh(3):
             self._digital_inputs = inputs
+            self._digital_inputs_sync = self._syncs
 
     def _on_emcy(self, data: bytes) -> None:
         try:
@@ -1376,7 +1385,7 @@ class Cia402Drive:
                     else velocity_units_to_joint(config, self._velocity_units))
         torque = (math.nan if self._torque_permille is None
                   else permille_to_joint_torque(config, self._torque_permille))
-        fresh = self.sample_ready
+        fresh = self._new[1] and self._new[2]  # the joint state; TPDO3 is kept apart
         for number in self._new:
             self._new[number] = False
         return DriveReading(position_rad=position, velocity_rad_s=velocity, torque_Nm=torque,

@@ -265,8 +265,10 @@ class CanSlaveHal(Hal):
         while time.monotonic() < deadline:
             self._cycle_frames(np.zeros(self.n))
             self._sync_and_collect(max(self.reply_timeout_s, self.period))
-            for drive in self.drives:
-                drive.reading()
+            for i, drive in enumerate(self.drives):
+                r = drive.reading()
+                if r.fresh:  # the first read() after activation starts from these
+                    self._last_q[i], self._last_v[i] = r.position_rad, r.velocity_rad_s
             pending = [d for d in self.drives if not getattr(d, "is_enabled", True)]
             faults = [d.fault for d in self.drives if d.fault]
             if faults:
@@ -529,11 +531,14 @@ class CanSlaveHal(Hal):
 
     def digital_inputs(self, joint: str) -> int | None:
         """0x60FD of ``joint``'s drive as its last TPDO3 reported, or None: no TPDO3 yet, or
-        ``miss_limit`` cycles in a row without a fresh sample from it."""
-        i = self.model.joint_names.index(joint)
-        if self._misses.get(joint, 0) >= self.miss_limit:
+        none answered the last ``miss_limit`` SYNCs."""
+        if not self.drives:
             return None
-        return getattr(self.drives[i], "digital_inputs", None) if self.drives else None
+        drive = self.drives[self.model.joint_names.index(joint)]
+        age = getattr(drive, "digital_inputs_age", None)
+        if age is None or age >= self.miss_limit:
+            return None
+        return drive.digital_inputs
 
     def status_counters(self) -> dict:
         return super().status_counters() | {
@@ -576,6 +581,11 @@ class CanMasterHal(Hal):
                          torque_limit=np.full(len(self.axes), hw.leader.force_limit))
         self._J_task = np.zeros((self.n, self.model.nv))
         self.deadman = hw.leader.deadman
+
+    @property
+    def deadman_always_held(self) -> bool:
+        """The file opted into ``deadman = "always-held"``: no person can be seen letting go."""
+        return self.deadman == ALWAYS_HELD
 
     def _warn_always_held(self) -> None:
         if self.deadman == ALWAYS_HELD:

@@ -20,8 +20,10 @@ the physics is deterministic:
   since the last step (once per cycle, since the HAL commands each motor once per cycle);
 - the F/T sensor answers with the plant's sensor wrench (filtered contact force, bias, noise);
 - on a leader arm (``[leader] deadman`` names a drive's digital input), that drive's 0x60FD
-  bit reads the operator's dead-man switch as the ``deadman`` schedule says (held, released,
-  or changes at given times: :func:`parse_deadman_schedule`);
+  bit reads the operator's dead-man switch: released until that drive is first enabled
+  (nobody takes the handle of an arm that is off), then as the ``deadman`` schedule says, its
+  times counted from that moment (:func:`parse_deadman_schedule`; by default the operator
+  presses it 0.3 s after, so the master sees a release and a press, as it must to engage);
 - the drives' heartbeat consumers run on this host's clock, also while every bus is quiet (a
   dead HAL sends nothing that would wake them).
 
@@ -41,6 +43,7 @@ import time
 import can
 import numpy as np
 
+from common.can.cia402 import PowerState
 from common.can.hardware import DeadmanInput, DriveConfig, HardwareConfig
 from common.recording import Recorder
 from sim.can_devices.ati_sensor import AtiSensorEmulator
@@ -50,7 +53,7 @@ from sim.plant import SlavePlant
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["CanDeviceHost", "virtual_bus_pair", "parse_deadman_schedule"]
+__all__ = ["CanDeviceHost", "virtual_bus_pair", "parse_deadman_schedule", "DEFAULT_DEADMAN"]
 
 SYNC_ID = 0x080
 
@@ -105,9 +108,12 @@ def virtual_bus_pair(hw: HardwareConfig, tag: str) -> tuple[dict[str, can.BusABC
     return side(), side()
 
 
+DEFAULT_DEADMAN = "released,held@0.3"
+
+
 def parse_deadman_schedule(text: str) -> tuple[tuple[float, bool], ...]:
     """``held``, ``released``, or changes in time: ``held,released@2.5,held@4`` (seconds after
-    the host starts serving; the first entry may omit ``@0``).
+    the switch's drive is first enabled; the first entry may omit ``@0``).
 
     Raises:
         ValueError: anything else (the message says the format).
@@ -149,14 +155,16 @@ class CanDeviceHost:
     ``record_capacity`` > 0 keeps that many ground-truth samples (:meth:`save_record`).
     ``hand_force`` (N, world, 3) is a constant force of an operator's hand on the tool, for an
     emulated leader arm (``python -m master --hal can``); it is added to the drives' torques as
-    ``J^T F`` before the plant's actuator limits. ``deadman`` is the dead-man switch of a leader
-    arm whose file names its input: ``"held"``, ``"released"`` or a schedule
-    (:func:`parse_deadman_schedule`); :meth:`set_deadman` changes it at any time.
+    ``J^T F`` before the plant's actuator limits; on an arm with a dead-man switch, from
+    ``HAND_DELAY_S`` after the switch is pressed, while it is held. ``deadman`` is the dead-man
+    switch of a leader arm whose file names its input: ``"held"``, ``"released"`` or a schedule
+    (:func:`parse_deadman_schedule`), from the moment its drive is first enabled (module
+    docstring); :meth:`set_deadman` changes it at any time.
     """
 
     def __init__(self, hw: HardwareConfig, buses: dict[str, can.BusABC], plant: SlavePlant,
                  joint_names: list[str], record_capacity: int = 0,
-                 hand_force: np.ndarray | None = None, deadman: str = "held"):
+                 hand_force: np.ndarray | None = None, deadman: str = DEFAULT_DEADMAN):
         self.hw, self.buses, self.plant = hw, buses, plant
         self.hand_force = None if hand_force is None else np.asarray(hand_force, dtype=float)
         # ground truth at each sample instant (SYNC, or an MIT step), for plots and analysis
@@ -199,13 +207,26 @@ class CanDeviceHost:
         self._deadman_input = (hw.leader.deadman if hw.leader is not None
                                and isinstance(hw.leader.deadman, DeadmanInput) else None)
         self._deadman_schedule = list(parse_deadman_schedule(deadman))
-        self._started_at: float | None = None
+        self._started_at: float | None = None  # when the switch's drive was first enabled
+        self._pressed_at: float | None = None
         self.deadman_held = False
-        self.set_deadman(self._deadman_schedule[0][1])
+        self.set_deadman(False)
+
+    HAND_DELAY_S = 0.5  # from pressing the dead-man switch to pushing the handle (s)
+
+    def _hand_pushes(self) -> bool:
+        """The hand pushes on an arm without a switch always; on one with a switch, from
+        HAND_DELAY_S after it was pressed (the master engages only with the handle at rest)."""
+        if self._deadman_input is None:
+            return True
+        return (self.deadman_held and self._pressed_at is not None
+                and time.monotonic() - self._pressed_at >= self.HAND_DELAY_S)
 
     def set_deadman(self, held: bool) -> None:
         """The operator holds (True) or lets go of (False) the dead-man switch: the named bit
         of that drive's 0x60FD, with the file's polarity (a no-op without one)."""
+        if held and not self.deadman_held:
+            self._pressed_at = time.monotonic()
         self.deadman_held = held
         d = self._deadman_input
         if d is None:
@@ -217,10 +238,15 @@ class CanDeviceHost:
 
     def _timers(self, now: float) -> float:
         """Run the schedule and the drives' timers; the seconds until the next one is due."""
-        if self._started_at is None:
-            self._started_at = now
         wait = 1.0
-        while len(self._deadman_schedule) > 1:
+        if self._started_at is None and self._deadman_input is not None:
+            if self.drives_by_joint[self._deadman_input.joint].power_state \
+                    is PowerState.OPERATION_ENABLED:
+                self._started_at = now
+                self.set_deadman(self._deadman_schedule[0][1])
+            else:
+                wait = 1e-3
+        while self._started_at is not None and len(self._deadman_schedule) > 1:
             at = self._started_at + self._deadman_schedule[1][0]
             if now < at:
                 wait = at - now
@@ -236,7 +262,9 @@ class CanDeviceHost:
 
     def _step_plant(self) -> None:
         tau = self.joint_torque.copy()
-        if self.hand_force is not None:  # an operator's hand on the tool (a leader arm's handle)
+        # an operator's hand on the tool (a leader arm's handle); on an arm with a dead-man
+        # switch, the hand that pushes is the hand that holds the switch
+        if self.hand_force is not None and self._hand_pushes():
             tau += self.plant.model.jacobian(self.plant.q)[:3].T @ self.hand_force
         self.plant.step(tau)
         self.steps += 1
