@@ -269,7 +269,10 @@ class CanSlaveHal(Hal):
                 r = drive.reading()
                 if r.fresh:  # the first read() after activation starts from these
                     self._last_q[i], self._last_v[i] = r.position_rad, r.velocity_rad_s
-            pending = [d for d in self.drives if not getattr(d, "is_enabled", True)]
+            # done when every drive is enabled and has given a sample of the joint (so the
+            # first read() after activation has a position for every joint)
+            pending = [d for i, d in enumerate(self.drives)
+                       if not getattr(d, "is_enabled", True) or math.isnan(self._last_q[i])]
             faults = [d.fault for d in self.drives if d.fault]
             if faults:
                 raise HalError(f"CAN HAL: {faults[0]}")
@@ -277,7 +280,7 @@ class CanSlaveHal(Hal):
                 return
         raise HalError("CAN HAL: " + ", ".join(d.config.name if hasattr(d.config, "name")
                                                else d.config.joint for d in pending)
-                       + " did not reach OPERATION ENABLED within 1 s")
+                       + " did not reach OPERATION ENABLED (with a sample) within 1 s")
 
     def _on_deactivate(self) -> None:
         """Torque off, confirmed (module docstring). From ``deactivate`` (or ``cleanup`` of an
