@@ -224,9 +224,15 @@ def summarize(all_runs: list[dict]) -> str:
     lines.append(f"  confirmed torque-free by SDO in {len(runs) - len(bad)} of {len(runs)} runs"
                  + (f" (not: runs {bad})" if bad else ""))
     if skipped:
-        lines.append(f"  {skipped} more runs never engaged: the slave's loop stalled past the "
-                     "consumer time and the drives disabled themselves first, e.g. "
-                     + next(r["not_engaged"] for r in all_runs if "not_engaged" in r)[-160:])
+        reasons: dict[str, int] = {}
+        for r in all_runs:
+            if "not_engaged" in r:
+                reason = r["not_engaged"].split("HAL fault: ")[-1]
+                reason = ("a drive lost the heartbeat (the slave's loop stalled past the "
+                          "consumer time)" if "0x8130" in reason else reason[:60])
+                reasons[reason] = reasons.get(reason, 0) + 1
+        lines.append(f"  {skipped} more runs never engaged, the slave's HAL faulting first: "
+                     + "; ".join(f"{n} x {why}" for why, n in reasons.items()))
     return "\n".join(lines)
 
 
