@@ -10,6 +10,7 @@ safety bounds (a shared, noisy 2-core machine), not benchmarks; ``bench/safety.p
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import time
@@ -134,9 +135,15 @@ def test_a_second_master_is_never_acted_on_and_the_real_one_regains_the_coupling
     assert again.size and (t[again[0]] - t_out) / 1e9 <= 2.5, (t[again[0]] - t_out) / 1e9
 
 
+def realtime(cpu: int) -> list[str]:
+    """As root, the loop at SCHED_FIFO on its own CPU (as the deploy units run it), so the load
+    of whatever else this shared machine runs does not decide the test; no flags otherwise."""
+    return ["--realtime-priority", "40", "--cpu", str(cpu)] if os.geteuid() == 0 else []
+
+
 def test_junk_floods_never_decouple_crash_or_move_the_slave(endpoint, tmp_path, procs):
-    s = slave(endpoint, tmp_path, procs)
-    m = master(endpoint, tmp_path, procs)
+    s = slave(endpoint, tmp_path, procs, *realtime(1))
+    m = master(endpoint, tmp_path, procs, "master", *realtime(0))
     assert wait_until(lambda: "-> engaged" in s.log.read_text(), 30.0), s.log.read_text()
     time.sleep(1.0)  # the engagement ramp is over
     # the flood comes from a process of its own at nice 19: an attacker's CPU is not the slave's
@@ -164,6 +171,7 @@ def test_junk_floods_never_decouple_crash_or_move_the_slave(endpoint, tmp_path, 
         engaged = float(np.mean(d["state"][window] == ENGAGED))
         print(f"junk at {w['rate'] or 'max'} /s (sent {w['achieved']:.0f} /s): "
               f"engaged {engaged:.4f}")
-        # a safety bound (the main branch before this change held 26-98 % of the time at
-        # 2k/s); bench/safety.py measures the fraction itself, against the 99 % target
-        assert engaged >= 0.95, (w, engaged)
+        # the issue's 99 % with the loops real-time; without root, a safety bound (the main
+        # branch before validation moved into the callback held 26-98 % of the time at 2k/s).
+        # bench/safety.py measures the share over repeated runs.
+        assert engaged >= (0.99 if realtime(0) else 0.95), (w, engaged)
