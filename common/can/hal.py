@@ -612,17 +612,22 @@ class CanMasterHal(Hal):
         return bool(inputs >> self.deadman.bit & 1) == self.deadman.active_high
 
     def _on_deactivate(self) -> None:
-        from common.hal import LifecycleState
+        """The leader's drives off, confirmed (:meth:`CanSlaveHal._on_deactivate`).
 
+        Raises:
+            HalError: a drive was not confirmed off; this HAL is then in FAULT too.
+        """
         if self.joints.state is LifecycleState.ACTIVE:
-            self.joints.deactivate()
+            try:
+                self.joints.deactivate()
+            except HalError as exc:
+                self.fault(f"leader arm: {exc}")
+                raise
 
     def _on_cleanup(self) -> None:
         self.joints.cleanup()
 
     def _read(self, t_ns: int) -> HalReading:
-        from common.hal import LifecycleState
-
         r = self.joints.read(t_ns)
         if self.joints.state is LifecycleState.FAULT:
             self.fault(f"leader arm: {self.joints.fault_reason}")
