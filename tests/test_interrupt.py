@@ -56,12 +56,12 @@ def alive(pid: int) -> bool:
     return state[state.rindex(")") + 2] != "Z"
 
 
-def wait_until(predicate, timeout: float) -> bool:
+def wait_until(predicate, timeout: float, step: float = 0.05) -> bool:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if predicate():
             return True
-        time.sleep(0.05)
+        time.sleep(step)
     return False
 
 
@@ -258,24 +258,38 @@ def test_demo_with_the_slave_on_can_stops_inside_its_private_namespace(tmp_path,
     check_clean_stop(c, signal.SIGINT, False, 130)
 
 
-@pytest.mark.parametrize("delay", [0.05, 0.3])
-def test_sim_signal_while_the_modules_load_is_acted_on_once_running(tmp_path, commands, delay):
-    """A Ctrl-C straight after the start (while Python imports numpy, pinocchio, zenoh) is kept
-    and gives the same clean stop, not a KeyboardInterrupt traceback."""
+def loading(c: Command, library: str) -> None:
+    """Wait until the process has mapped ``library`` (a compiled module it imports after its
+    early signal handler is in place): it is past the interpreter's start-up, still loading."""
+
+    def mapped() -> bool:
+        try:
+            return library in Path(f"/proc/{c.popen.pid}/maps").read_text()
+        except OSError:
+            return False
+
+    assert wait_until(mapped, 60.0, step=0.001), c.report()
+
+
+@pytest.mark.parametrize("library", ["numpy", "pinocchio"])
+def test_sim_signal_while_the_modules_load_is_acted_on_once_running(tmp_path, commands,
+                                                                    library):
+    """A Ctrl-C while Python imports numpy, pinocchio, zenoh is kept and gives the same clean
+    stop, not a KeyboardInterrupt traceback."""
     c = Command(["-m", "sim", "experiments", "--out", str(tmp_path / "out")], tmp_path)
     commands.append(c)
-    time.sleep(delay)
+    loading(c, library)
     check_clean_stop(c, signal.SIGINT, False, 130)
 
 
 @pytest.mark.parametrize("side", ["slave", "master"])
-@pytest.mark.parametrize("delay", [0.05, 0.3])
+@pytest.mark.parametrize("library", ["numpy", "pinocchio"])
 def test_node_signal_while_the_modules_load_stops_with_status_0(tmp_path, commands, side,
-                                                                delay):
+                                                                library):
     """The same for ``python -m slave`` and ``python -m master``: kept while loading, then a
     stop during start-up (status 0, no traceback)."""
     flag = "--listen" if side == "slave" else "--connect"
     c = Command(["-m", side, "--hal", "sim", flag, f"tcp/127.0.0.1:{free_port()}"], tmp_path)
     commands.append(c)
-    time.sleep(delay)
+    loading(c, library)
     check_clean_stop(c, signal.SIGINT, False, 0)
