@@ -23,6 +23,11 @@ bus (this process, a passive CANopen node) then sees only what a CiA 301/402 mas
 - by SDO after that: statusword 0x6041 (must not be OPERATION_ENABLED) and torque actual
   0x6077 (must be 0).
 
+``--signal TERM`` sends SIGTERM instead, the slave's orderly stop: the observer records the
+frames of the HAL's torque off for each drive (RPDO1 "disable voltage, 0 torque", the SYNC
+after it, controlword 0x0000 by SDO, the statusword read by SDO, NMT enter pre-operational) and
+the time to the first TPDO1 or SDO statusword that shows the drive off.
+
 It prints, per drive and over all drives, the time from SIGKILL to the EMCY (torque-free) and
 from the last heartbeat to the EMCY (the consumer time), as median / p90 / max over the runs.
 """
@@ -91,8 +96,12 @@ def with_consumer_time(hardware: Path, consumer_ms: int, out: Path) -> Path:
     return out
 
 
-def measure_once(hardware: Path, tmp: Path, port: int, realtime: bool = False) -> dict:
-    """One run (module docstring); must run in a loopback-only network namespace."""
+def measure_once(hardware: Path, tmp: Path, port: int, realtime: bool = False,
+                 sig: str = "KILL") -> dict:
+    """One run (module docstring); must run in a loopback-only network namespace. ``sig``
+    ``"TERM"`` stops the slave in order instead: the frames of its confirmed torque off are
+    recorded (``seen``) and the time to the first TPDO1 or SDO statusword showing each drive
+    off."""
     from common.can.cia402 import PowerState, statusword_to_state
     from common.can.hardware import load_hardware
 
@@ -157,19 +166,14 @@ def measure_once(hardware: Path, tmp: Path, port: int, realtime: bool = False) -
             if msg.arbitration_id == hb_id:
                 last_heartbeat = time.monotonic()
         t_kill = time.monotonic()
-        os.kill(slave.pid, signal.SIGKILL)
-        emcy_at: dict[int, float] = {}
-        deadline = t_kill + 2.0
-        while len(emcy_at) < len(nodes) and time.monotonic() < deadline:
-            msg = bus.recv(0.01)
-            if msg is None:
-                continue
-            now = time.monotonic()
-            node = msg.arbitration_id - 0x080
-            if node in nodes and len(msg.data) == 8 and \
-                    struct.unpack_from("<H", bytes(msg.data))[0] == EMCY_HEARTBEAT:
-                emcy_at.setdefault(node, now)
-        slave.wait(5)
+        result["signal"] = sig
+        os.kill(slave.pid, signal.SIGKILL if sig == "KILL" else signal.SIGTERM)
+        if sig == "KILL":
+            emcy_at = _watch_heartbeat_loss(bus, nodes, t_kill + 2.0)
+        else:
+            emcy_at, result["seen"] = _watch_orderly_stop(bus, nodes, t_kill + 5.0)
+        slave.wait(10)
+        result["slave_exit"] = slave.returncode
         result["kill_to_off_ms"] = {str(n): 1e3 * (emcy_at[n] - t_kill) for n in emcy_at}
         if last_heartbeat is not None:  # a heartbeat in flight at the kill is not counted
             result["last_heartbeat_to_kill_ms"] = 1e3 * (t_kill - last_heartbeat)
@@ -198,6 +202,60 @@ def measure_once(hardware: Path, tmp: Path, port: int, realtime: bool = False) -
     return result
 
 
+def _watch_heartbeat_loss(bus, nodes: list[int], deadline: float) -> dict[int, float]:
+    """When each drive's EMCY 0x8130 arrives (monotonic s)."""
+    emcy_at: dict[int, float] = {}
+    while len(emcy_at) < len(nodes) and time.monotonic() < deadline:
+        msg = bus.recv(0.01)
+        if msg is None:
+            continue
+        node = msg.arbitration_id - 0x080
+        if node in nodes and len(msg.data) == 8 and \
+                struct.unpack_from("<H", bytes(msg.data))[0] == EMCY_HEARTBEAT:
+            emcy_at.setdefault(node, time.monotonic())
+    return emcy_at
+
+
+def _watch_orderly_stop(bus, nodes: list[int], deadline: float):
+    """After SIGTERM: when each drive first reported itself off (TPDO1, or the SDO upload of
+    0x6041), and which frames of the torque-off sequence (CiA 301/402) went by, per drive."""
+    from common.can.cia402 import PowerState, statusword_to_state
+
+    off_at: dict[int, float] = {}
+    seen = {str(n): [] for n in nodes}
+
+    def note(n: int, what: str) -> None:
+        if what not in seen[str(n)]:
+            seen[str(n)].append(what)
+
+    while time.monotonic() < deadline and not all("nmt pre-operational" in seen[str(n)]
+                                                  for n in nodes):
+        msg = bus.recv(0.01)
+        if msg is None:
+            continue
+        now, can_id, data = time.monotonic(), msg.arbitration_id, bytes(msg.data)
+        if can_id - 0x200 in nodes and data == bytes(4):
+            note(can_id - 0x200, "rpdo1 disable voltage, 0 torque")
+        elif can_id == 0x080 and not data:
+            for n in nodes:
+                if "rpdo1 disable voltage, 0 torque" in seen[str(n)]:
+                    note(n, "sync")
+        elif can_id - 0x180 in nodes and len(data) == 6:
+            if statusword_to_state(struct.unpack_from("<H", data)[0]) not in (
+                    PowerState.OPERATION_ENABLED, PowerState.QUICK_STOP_ACTIVE):
+                off_at.setdefault(can_id - 0x180, now)
+        elif can_id - 0x600 in nodes and data[:4] == bytes([0x2B, 0x40, 0x60, 0]):
+            note(can_id - 0x600, f"sdo controlword 0x{data[4] | data[5] << 8:04X}")
+        elif can_id - 0x580 in nodes and data[:4] == bytes([0x4B, 0x41, 0x60, 0]):
+            note(can_id - 0x580, "sdo statusword read")
+            if statusword_to_state(data[4] | data[5] << 8) not in (
+                    PowerState.OPERATION_ENABLED, PowerState.QUICK_STOP_ACTIVE):
+                off_at.setdefault(can_id - 0x580, now)
+        elif can_id == 0x000 and len(data) == 2 and data[0] == 0x80 and data[1] in nodes:
+            note(data[1], "nmt pre-operational")
+    return off_at, seen
+
+
 def _percentile(values: list[float], q: float) -> float:
     ordered = sorted(values)
     return ordered[min(len(ordered) - 1, round(q * (len(ordered) - 1)))]
@@ -209,9 +267,10 @@ def summarize(all_runs: list[dict]) -> str:
     if not runs:
         return f"no run engaged ({skipped} runs): " + all_runs[0]["not_engaged"]
     all_ms = [v for r in runs for v in r["kill_to_off_ms"].values()]
-    lines = [f"SIGKILL of python -m slave --hal can -> torque-free drives (EMCY 0x8130, then "
-             f"0x6041 / 0x6077 by SDO), {len(runs)} runs, consumer time "
-             f"{runs[0]['consumer_time_ms']} ms:"]
+    how = ("(EMCY 0x8130, then 0x6041 / 0x6077 by SDO)" if runs[0]["signal"] == "KILL" else
+           "(first TPDO1 or SDO statusword showing each drive off)")
+    lines = [f"SIG{runs[0]['signal']} of python -m slave --hal can -> torque-free drives {how}, "
+             f"{len(runs)} runs, consumer time {runs[0]['consumer_time_ms']} ms:"]
     if all_ms:
         lines.append(f"  all drives: median {statistics.median(all_ms):.1f} ms, p90 "
                      f"{_percentile(all_ms, 0.9):.1f} ms, max {max(all_ms):.1f} ms, min "
@@ -242,6 +301,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--runs", type=int, default=20)
     parser.add_argument("--hardware", default=str(HW_UDP), help="udp_multicast hardware file")
     parser.add_argument("--json", help="write every run's figures to this file")
+    parser.add_argument("--signal", choices=["KILL", "TERM"], default="KILL",
+                        help="SIGKILL (the drives' watchdog) or SIGTERM (the slave's orderly "
+                        "stop) (default: %(default)s)")
     parser.add_argument("--consumer-ms", type=int, default=80,
                         help="the drives' heartbeat consumer time for the runs (ms)")
     parser.add_argument("--realtime", action="store_true",
@@ -264,7 +326,8 @@ def main(argv: list[str] | None = None) -> int:
         with tempfile.TemporaryDirectory(prefix="twoport-sigkill-") as tmp:
             hardware = with_consumer_time(Path(args.hardware), args.consumer_ms,
                                           Path(tmp) / "hardware.toml")
-            run = measure_once(hardware, Path(tmp), 7600 + i % 50, args.realtime)
+            run = measure_once(hardware, Path(tmp), 7600 + i % 50, args.realtime,
+                               args.signal)
         runs.append(run)
         print(f"run {i + 1}: " + json.dumps(run), flush=True)
     print(summarize(runs))

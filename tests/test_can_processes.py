@@ -224,3 +224,25 @@ def _check_sigkill_run(run: dict) -> None:
     # the requirement is within the consumer time (80 ms <= 100 ms); this bound leaves 70 ms
     # for the scheduling of three processes on a shared 2-CPU machine
     assert max(run["kill_to_off_ms"].values()) < run["consumer_time_ms"] + 70, run
+
+
+@pytest.mark.skipif(bool(NETNS_REASON), reason=NETNS_REASON or "namespaces available")
+def test_sigterm_of_the_slave_on_can_turns_the_drives_off_in_order_confirmed_on_the_bus(tmp_path):
+    """SIGTERM of ``python -m slave --hal can`` while the drives apply torque: on the bus, for
+    each drive, the RPDO1 "disable voltage, 0 torque", a SYNC after it, controlword 0x0000 by
+    SDO, the statusword read back by SDO and NMT enter pre-operational, in that order; the
+    slave exits 0 and the drives are SWITCH_ON_DISABLED with torque actual 0 by SDO. (Three
+    runs, at least one must engage on this shared machine: see the SIGKILL test.)"""
+    out = tmp_path / "sigterm.json"
+    result = run_in_namespace(tmp_path, f"{sys.executable} bench/can_sigkill.py --runs 3 "
+                                        f"--signal TERM --json {out}\n")
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    engaged = [r for r in json.loads(out.read_text()) if "not_engaged" not in r]
+    assert engaged
+    for run in engaged:
+        assert run["torque_free"] and run["slave_exit"] == 0, run
+        for node, seen in run["seen"].items():
+            assert seen == ["rpdo1 disable voltage, 0 torque", "sync", "sdo controlword 0x0000",
+                            "sdo statusword read", "nmt pre-operational"], (node, seen)
+        for node, after in run["after"].items():
+            assert after == {"state": "SWITCH_ON_DISABLED", "torque_actual_permille": 0}, node
