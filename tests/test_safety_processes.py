@@ -41,11 +41,17 @@ def state_at(d: dict, seq_at_least: int) -> tuple[int, int]:
     return int(d["state"][i]), int(d["t_ns"][i])
 
 
+def realtime(cpu: int) -> list[str]:
+    """As root, the loop at SCHED_FIFO on its own CPU (as the deploy units run it), so the load
+    of whatever else this shared machine runs does not decide the test; no flags otherwise."""
+    return ["--realtime-priority", "40", "--cpu", str(cpu)] if os.geteuid() == 0 else []
+
+
 def test_deadman_engagement_needs_both_flags_a_fresh_press_and_a_handle_at_rest(
         endpoint, tmp_path, procs):
     peer = ScriptedMaster(endpoint, flags=LIVE_FLAGS).start()  # requesting before the slave
     try:
-        s = slave(endpoint, tmp_path, procs)
+        s = slave(endpoint, tmp_path, procs, *realtime(1))
         assert peer.wait_status(lambda st: st["cycles"] > 1500, 30.0)
         # a request held since before the slave started is not a fresh request
         assert {st["supervisor"]["state"] for st in peer.statuses} == {"idle"}
@@ -86,8 +92,8 @@ def test_deadman_engagement_needs_both_flags_a_fresh_press_and_a_handle_at_rest(
 @pytest.mark.parametrize("how", ["own-stream", "copied-stream", "interleaved"])
 def test_a_second_master_is_never_acted_on_and_the_real_one_regains_the_coupling(
         endpoint, tmp_path, procs, how):
-    s = slave(endpoint, tmp_path, procs)
-    master(endpoint, tmp_path, procs)
+    s = slave(endpoint, tmp_path, procs, *realtime(1))
+    master(endpoint, tmp_path, procs, "master", *realtime(0))
     assert wait_until(lambda: "-> engaged" in s.log.read_text(), 30.0), s.log.read_text()
     time.sleep(1.0)
     intruder = ScriptedMaster(endpoint)
@@ -133,12 +139,6 @@ def test_a_second_master_is_never_acted_on_and_the_real_one_regains_the_coupling
     # the real master regains the coupling within 2.5 s of the intruder leaving
     again = np.flatnonzero((t > t_out) & (state == ENGAGED))
     assert again.size and (t[again[0]] - t_out) / 1e9 <= 2.5, (t[again[0]] - t_out) / 1e9
-
-
-def realtime(cpu: int) -> list[str]:
-    """As root, the loop at SCHED_FIFO on its own CPU (as the deploy units run it), so the load
-    of whatever else this shared machine runs does not decide the test; no flags otherwise."""
-    return ["--realtime-priority", "40", "--cpu", str(cpu)] if os.geteuid() == 0 else []
 
 
 def test_junk_floods_never_decouple_crash_or_move_the_slave(endpoint, tmp_path, procs):
