@@ -23,6 +23,7 @@ from pathlib import Path
 import pytest
 
 from sim.demo import free_port, wait_for_line
+from tests.test_processes import wait_until
 
 ROOT = Path(__file__).resolve().parents[1]
 EXIT_BOUND_S = 10.0  # generous: the commands take well under 3 s here when the host is idle
@@ -54,15 +55,6 @@ def alive(pid: int) -> bool:
     except OSError:
         return False
     return state[state.rindex(")") + 2] != "Z"
-
-
-def wait_until(predicate, timeout: float, step: float = 0.05) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(step)
-    return False
 
 
 class Command:
