@@ -20,6 +20,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import signal
 import socket
 import subprocess
 import sys
@@ -271,19 +272,28 @@ def run_demo(duration: float = 5.0, out: Path | None = None, port: int | None = 
                 hal_args = ["--hal", "can", "--hardware", hardware]
             else:
                 hal_args = ["--hal", "sim", "--environment", "aluminum"]
+            # Both run until stopped (the long --duration is a backstop): the run is
+            # ``duration`` from the engagement, however long start-up and the operator's
+            # dead-man press take on this machine.
+            backstop = str(duration + 120.0)
             slave = start_process("slave", [*hal_args, "--listen", endpoint, "--duration",
-                                            str(duration + 2.5), "--record", str(slave_rec),
+                                            backstop, "--record", str(slave_rec),
                                             *config_args, *(extra_slave or [])], slave_log)
             procs.append(slave)
             if not wait_for_line(slave_log, "slave up", 30.0):
                 raise RuntimeError("the slave did not start:\n" + slave_log.read_text())
             master = start_process("master", ["--hal", "sim", "--connect", endpoint,
-                                              "--duration", str(duration + 1.0), "--record",
+                                              "--duration", backstop, "--record",
                                               str(master_rec), *config_args,
                                               *(extra_master or [])], master_log)
             procs.append(master)
-            master.wait(timeout=duration + 60)
-            slave.wait(timeout=duration + 60)
+            if not wait_for_line(slave_log, "-> engaged", 60.0):
+                raise RuntimeError("the slave never engaged:\n" + slave_log.read_text()[-2000:]
+                                   + master_log.read_text()[-2000:])
+            time.sleep(duration + 0.5)
+            for proc in (master, slave):  # the master first: the slave sees it go, and HOLDs
+                proc.send_signal(signal.SIGTERM)
+                proc.wait(timeout=60)
         except BaseException:  # failed or interrupted: stop everything promptly
             stop_processes(procs)
             raise
