@@ -32,8 +32,13 @@ from common.transport import Keys, Side, ZenohSettings
 __all__ = ["ScriptedMaster", "JunkPublisher", "JUNK", "open_session"]
 
 
-def open_session(endpoint: str) -> zenoh.Session:
-    config = ZenohSettings.for_side(Side.MASTER, connect=[endpoint]).to_config()
+def open_session(endpoint: str | None, config_file: str | None = None) -> zenoh.Session:
+    """A master-side session connecting to ``endpoint``, or as the Zenoh ``config_file`` says
+    (e.g. a TLS config with the master's certificate)."""
+    if config_file is not None:
+        config = ZenohSettings(config_file=config_file).to_config()
+    else:
+        config = ZenohSettings.for_side(Side.MASTER, connect=[endpoint]).to_config()
     return zenoh.open(config)
 
 
@@ -53,9 +58,10 @@ class ScriptedMaster:
     count and the newest slave state) at any time; the next message carries them.
     """
 
-    def __init__(self, endpoint: str, robot: str = "paper_2dof", period_s: float = 1e-3,
-                 stream_id: int | None = None, flags: Flags = LIVE_FLAGS):
-        self.session = open_session(endpoint)
+    def __init__(self, endpoint: str | None, robot: str = "paper_2dof", period_s: float = 1e-3,
+                 stream_id: int | None = None, flags: Flags = LIVE_FLAGS,
+                 config_file: str | None = None):
+        self.session = open_session(endpoint, config_file)
         self.keys = Keys(robot)
         self.period_s = period_s
         self.stream_id = new_stream_id() if stream_id is None else stream_id

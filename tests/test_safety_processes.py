@@ -11,20 +11,24 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from common.messages import LIVE_FLAGS, Flags
+from sim.demo import free_port
 from tests.peers import ScriptedMaster
 from tests.test_processes import (
     ENGAGED,
     HOLD,
     IDLE,
     ROOT,
+    Proc,
     endpoint,
     master,
     procs,
@@ -89,17 +93,43 @@ def test_deadman_engagement_needs_both_flags_a_fresh_press_and_a_handle_at_rest(
     assert not d["torque_on"][:first].any()
 
 
-@pytest.mark.parametrize("how", ["own-stream", "copied-stream", "interleaved"])
+def mtls(tmp_path: Path) -> tuple[list[str], list[str], str]:
+    """The deploy kit's mutual-TLS configs (certificates from deploy/tls/make-certs.sh, the
+    ACL), on 127.0.0.1 and a free port: (slave args, master args, the master's config)."""
+    from test_deploy_run import Site, make_certs
+
+    if shutil.which("openssl") is None:
+        pytest.skip("openssl is needed to make the certificates")
+    site = Site(tmp_path, free_port(), make_certs(tmp_path))
+    slave_config = site.config("slave", "/etc/twoport/zenoh/slave-tls.json5", tmp_path)
+    master_config = site.config("master", "/etc/twoport/zenoh/master-tls.json5", tmp_path)
+    return (["--zenoh-config", str(slave_config)], ["--zenoh-config", str(master_config)],
+            str(master_config))
+
+
+@pytest.mark.parametrize("how", ["own-stream", "copied-stream", "interleaved",
+                                 "mtls-same-certificate"])
 def test_a_second_master_is_never_acted_on_and_the_real_one_regains_the_coupling(
         endpoint, tmp_path, procs, how):
-    s = slave(endpoint, tmp_path, procs, *realtime(1))
-    master(endpoint, tmp_path, procs, "master", *realtime(0))
+    if how.startswith("mtls"):
+        slave_args, master_args, intruder_config = mtls(tmp_path)
+        s = Proc("slave", ["--duration", "60", *slave_args, *realtime(1)], tmp_path)
+        procs.append(s)
+        s.wait_up()
+        procs.append(Proc("master", ["--duration", "60", *master_args, *realtime(0)],
+                          tmp_path))
+        intruder_endpoint = None
+    else:
+        s = slave(endpoint, tmp_path, procs, *realtime(1))
+        master(endpoint, tmp_path, procs, "master", *realtime(0))
+        intruder_config, intruder_endpoint = None, endpoint
     assert wait_until(lambda: "-> engaged" in s.log.read_text(), 30.0), s.log.read_text()
     time.sleep(1.0)
-    intruder = ScriptedMaster(endpoint)
+    # under mTLS the intruder holds the master's own certificate, so the ACL lets it publish
+    intruder = ScriptedMaster(intruder_endpoint, config_file=intruder_config)
     try:
         assert wait_until(lambda: intruder.slave is not None and intruder.statuses, 10.0)
-        if how != "own-stream":  # forges the real master's id, as the slave's status shows it
+        if how in ("copied-stream", "interleaved"):  # forges the real master's id
             intruder.stream_id = int(intruder.statuses[-1]["messages"]["stream_id"], 16)
         if how == "interleaved":
             intruder.next_seq = lambda _i, sl: 0 if sl is None else sl.echo_seq + 1
