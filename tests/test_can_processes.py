@@ -142,7 +142,9 @@ def test_leader_arm_master_process_on_can_drives_the_slave(tmp_path):
     """``python -m master --hal can``: a leader arm on two emulated CiA 402 drives
     (``python -m sim can-devices``, a low-friction arm with a 1 N hand on its handle) drives
     ``python -m slave --hal sim`` over Zenoh. The master's handle position comes through CAN as
-    the leader's ground truth, and the slave follows it."""
+    the leader's ground truth, and the slave follows it. The emulated operator presses the
+    dead-man switch 0.3 s after the arm is enabled (the master engages only after a release and
+    a press) and pushes 0.5 s after that (with the handle at rest when it engages)."""
     import numpy as np
 
     config = tmp_path / "leader.toml"
@@ -152,9 +154,9 @@ def test_leader_arm_master_process_on_can_drives_the_slave(tmp_path):
                f" --config {config} --hand-force -1 0 0 --duration 60"
                f" --record {tmp_path}/truth.npz")
     slave = (f"{sys.executable} -m slave --hal sim --environment free --listen "
-             f"tcp/127.0.0.1:7503 --duration 6 --record {tmp_path}/slave.npz")
+             f"tcp/127.0.0.1:7503 --duration 7 --record {tmp_path}/slave.npz")
     master = (f"{sys.executable} -m master --hal can --hardware {HW_LEADER} --connect "
-              f"tcp/127.0.0.1:7503 --duration 3 --record {tmp_path}/master.npz")
+              f"tcp/127.0.0.1:7503 --duration 4 --record {tmp_path}/master.npz")
     result = run_in_namespace(
         tmp_path,
         background(devices, tmp_path / "devices.log", "can-devices up", "DEV")
