@@ -16,8 +16,8 @@ in :mod:`common.can.cia402` (or any CANopen master) sees only frames.
   abort connection option 0x6007 (1 fault, 2 disable voltage, 3 quick stop; CiA 402 default
   1) at once, without waiting for a SYNC, and, by the communication error behaviour 0x1029's
   default, goes from OPERATIONAL to PRE-OPERATIONAL. It watches again from the next heartbeat.
-  The timers run on the drive's own clock (``clock``), checked by :meth:`process` and
-  :meth:`check_timers`.
+  The timers run on the drive's own clock (``clock``), checked by :meth:`process` (unless
+  ``timers_in_process`` is off) and :meth:`check_timers`.
 - **SDO server** (0x600+n -> 0x580+n) from canopen's :class:`canopen.LocalNode` over
   :func:`common.can.cia402.cia402_object_dictionary`, with the device's own checks on writes:
   supported mode (0 or 10), rated torque > 0, PDO COB-ID changes only while the PDO is
@@ -292,7 +292,7 @@ class EmulatedCia402Drive(ThreadedEmulator):
                  device_type: int = 0x0002_0000 | DEVICE_PROFILE_402,
                  supported_modes: int = SUPPORTED_MODE_CST_BIT,
                  clock: Callable[[], float] = time.monotonic, sdo_deaf_after_boot: int = 0,
-                 mode_switch_reads: int = 0):
+                 mode_switch_reads: int = 0, timers_in_process: bool = True):
         if not 1 <= node_id <= 127:
             raise ValueError(f"node_id must be 1..127, got {node_id!r}")
         self.node_id = node_id
@@ -333,6 +333,9 @@ class EmulatedCia402Drive(ThreadedEmulator):
         self.applied_motor_torque_Nm = 0.0  # what the plant was last told, N m
         self.digital_inputs = 0  # 0x60FD, as the drive's input terminals read now
         self._clock = clock
+        # process() runs the timers after the frames it handled; a host that hands frames one
+        # at a time runs them itself once its buses are drained (check_timers)
+        self.timers_in_process = timers_in_process
         self._heartbeat_seen_at: float | None = None  # drive clock, s; None: not watching
         self._controlword_written = False  # by SDO, since the last look
         self.sdo_deaf_after_boot = sdo_deaf_after_boot
@@ -415,7 +418,8 @@ class EmulatedCia402Drive(ThreadedEmulator):
             self._apply_injections()
             # after the frames that were waiting: a heartbeat that reached the drive in time
             # counts even if this emulator was slow to look at it
-            self._check_heartbeat()
+            if self.timers_in_process:
+                self._check_heartbeat()
             return handled
 
     # -- frames ------------------------------------------------------------------------------

@@ -194,6 +194,7 @@ class CanDeviceHost:
             else:
                 emulator = MitMotorEmulator(tap, d.node_id, d.model, proxy)
                 self._mit_commands[d.node_id] = 0
+            emulator.timers_in_process = False  # run by this host once its buses are drained
             self._timed.append(emulator)
             self._emulators[d.bus].append((tap, emulator))
         if hw.ft_sensor is not None:

@@ -121,6 +121,7 @@ class MitMotorEmulator(ThreadedEmulator):
         self._clock = clock
         self._last_frame_at: float | None = None
         self.timeouts = 0  # commands dropped by the CAN timeout
+        self.timers_in_process = True  # a host that drains its buses first runs them itself
 
     # -- fault injection -------------------------------------------------------------------------
     def inject_error(self, code: int) -> None:
@@ -150,7 +151,8 @@ class MitMotorEmulator(ThreadedEmulator):
 
     def process(self, timeout: float = 0.0) -> int:
         handled = super().process(timeout)
-        self.check_timers()
+        if self.timers_in_process:
+            self.check_timers()
         return handled
 
     def handle(self, msg: can.Message) -> bool:
