@@ -5,9 +5,9 @@
 it is not in one already). The hardware file (``sim/hardware/paper_2dof_udp.toml``) is used
 with its ``[heartbeat] consumer_time_ms`` set to ``--consumer-ms``.
 
-On a shared machine the slave's loop (Python, not real time) can stall for longer than the
-consumer time, typically while the master process starts; the drives then (rightly) disable
-themselves before the kill, and such a run is reported and counted, not measured.
+On a shared machine a run may not engage at all: the slave's HAL faults first (replies missed
+under load, or, if its loop stalls for longer than the consumer time, the drives disabling
+themselves). Such a run is reported and counted by its fault, not measured.
 ``--realtime`` runs the slave's loop SCHED_FIFO 50, as on the robot (on 2 CPUs it starves the
 emulators instead, which then miss replies).
 

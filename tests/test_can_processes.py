@@ -208,9 +208,8 @@ def test_sigkill_of_the_slave_on_can_leaves_the_drives_torque_free_within_the_he
     any more, yet each drive sends EMCY 0x8130 and is SWITCH_ON_DISABLED with torque actual 0
     by SDO, one heartbeat consumer time (80 ms here) after the last heartbeat.
     (``bench/can_sigkill.py`` measures the distribution.) On this shared machine a run may
-    not engage at all, because the slave's loop, not real time, stalled past 80 ms first and
-    the drives disabled themselves (the watchdog too): three runs are made, at least one must
-    engage, and every run that engaged must be torque-free."""
+    not engage at all (the slave's HAL faulting first, on replies missed under load): three
+    runs are made, at least one must engage, and every run that engaged must be torque-free."""
     out = tmp_path / "sigkill.json"
     result = run_in_namespace(tmp_path, f"{sys.executable} bench/can_sigkill.py --runs 3 "
                                         f"--consumer-ms 80 --json {out}\n")
