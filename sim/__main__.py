@@ -168,7 +168,7 @@ def _can_devices(args: argparse.Namespace) -> int:
     from common.can.hardware import HardwareConfigError, load_hardware
     from common.config import load_node_config
     from common.hal import HalError
-    from sim.can_devices.host import CanDeviceHost
+    from sim.can_devices.host import DEFAULT_DEADMAN, CanDeviceHost, parse_deadman_schedule
     from sim.hal import scenario_from
     from sim.plant import SlavePlant
 
@@ -178,6 +178,12 @@ def _can_devices(args: argparse.Namespace) -> int:
     if args.hand_force is not None and not (
             all(np.isfinite(args.hand_force)) and np.linalg.norm(args.hand_force) <= 50.0):
         print("error: --hand-force must be finite, at most 50 N", file=sys.stderr)
+        return 2
+    deadman = args.deadman or DEFAULT_DEADMAN
+    try:
+        parse_deadman_schedule(deadman)
+    except ValueError as exc:
+        print(f"error: --deadman: {exc}", file=sys.stderr)
         return 2
     try:
         hw = load_hardware(args.hardware)
@@ -206,7 +212,7 @@ def _can_devices(args: argparse.Namespace) -> int:
     if args.record:
         capacity = round((args.duration or 600.0) / node.control.period) + 1000
     host = CanDeviceHost(hw, buses, plant, model.joint_names, record_capacity=capacity,
-                         hand_force=args.hand_force)
+                         hand_force=args.hand_force, deadman=deadman)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
@@ -278,6 +284,10 @@ def main(argv: list[str] | None = None) -> int:
     dev.add_argument("--hand-force", type=float, nargs=3, metavar=("FX", "FY", "FZ"),
                      help="a constant hand force on the tool (N, world): an operator on an "
                      "emulated leader arm")
+    dev.add_argument("--deadman", metavar="SCHEDULE",
+                     help="an emulated leader arm's dead-man switch: held, released, or a "
+                     "schedule such as released,held@0.3,released@5 (s from when its drive is "
+                     "first enabled; default: released, pressed 0.3 s after)")
     dev.add_argument("--record", metavar="FILE", help="save the plant's ground truth at each "
                      "sample (.npz) at exit (the first 600 s, or --duration)")
     dev.set_defaults(func=_can_devices)

@@ -251,3 +251,11 @@ def test_sigterm_of_the_slave_on_can_turns_the_drives_off_in_order_confirmed_on_
                             "sdo statusword read", "nmt pre-operational"], (node, seen)
         for node, after in run["after"].items():
             assert after == {"state": "SWITCH_ON_DISABLED", "torque_actual_permille": 0}, node
+
+
+def test_can_devices_refuses_a_bad_deadman_schedule_with_status_2():
+    result = subprocess.run([sys.executable, "-m", "sim", "can-devices", "--hardware",
+                             str(HW_LEADER), "--deadman", "held,pressed@2"], cwd=ROOT,
+                            capture_output=True, text=True, timeout=60)
+    assert result.returncode == 2, result.stderr
+    assert "--deadman" in result.stderr and "Traceback" not in result.stderr
