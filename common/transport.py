@@ -497,6 +497,11 @@ class Link:
             item = state_filter(data, t_receive_ns)
             if item is not None:
                 self._state_mailbox.put(item, t_receive_ns)
+            else:
+                # A rejected sample: yield the interpreter before this link's next one. Under a
+                # flood the flooding link's thread would otherwise take the GIL back at once,
+                # sample after sample, and keep the peer's link waiting for tens of ms.
+                time.sleep(0)
         except Exception:  # noqa: BLE001 - nothing a sample holds may escape into Zenoh
             self._state_filter_errors += 1
             if self._state_filter_errors == 1:
