@@ -17,7 +17,7 @@ Everything is repeated ``--runs`` times (default 3); the table gives the median 
 spread (min-max) over runs, and the machine's CPU load from other processes during each run
 (``/proc/stat`` minus the run's own processes).
 
-    python bench/safety.py [--runs 3] [--flood-s 3] [--releases 20] [--json FILE]
+    python bench/safety.py [--runs 3] [--flood-s 3] [--releases 20] [--realtime] [--json FILE]
 """
 
 from __future__ import annotations
@@ -90,11 +90,16 @@ def _stop(p: subprocess.Popen) -> None:
             p.wait()
 
 
-def flood_run(tmp: Path, flood_s: float) -> dict:
+def _rt(realtime: bool, cpu: int) -> list[str]:
+    return ["--realtime-priority", "40", "--cpu", str(cpu)] if realtime else []
+
+
+def flood_run(tmp: Path, flood_s: float, realtime: bool = False) -> dict:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     slave = _start("slave", ["--listen", endpoint, "--duration", "120", "--record",
-                             str(tmp / "slave.npz")], tmp / "slave.log")
-    master = _start("master", ["--connect", endpoint, "--duration", "120"], tmp / "master.log")
+                             str(tmp / "slave.npz"), *_rt(realtime, 1)], tmp / "slave.log")
+    master = _start("master", ["--connect", endpoint, "--duration", "120", *_rt(realtime, 0)],
+                    tmp / "master.log")
     try:
         if not wait_for_line(tmp / "slave.log", "-> engaged", 60):
             raise RuntimeError("no engagement: " + (tmp / "slave.log").read_text()[-2000:])
@@ -130,11 +135,11 @@ def flood_run(tmp: Path, flood_s: float) -> dict:
     return result
 
 
-def release_run(tmp: Path, releases: int) -> dict:
+def release_run(tmp: Path, releases: int, realtime: bool = False) -> dict:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     peer = ScriptedMaster(endpoint, flags=Flags.ENGAGE_REQUEST).start()  # released at first
     slave = _start("slave", ["--listen", endpoint, "--duration", "120", "--record",
-                             str(tmp / "release.npz")], tmp / "release.log")
+                             str(tmp / "release.npz"), *_rt(realtime, 1)], tmp / "release.log")
     marks = []
     try:
         if not wait_for_line(tmp / "release.log", "slave up", 60):
@@ -167,7 +172,11 @@ def release_run(tmp: Path, releases: int) -> dict:
         first = int(d["peer_seq"][i])
         states.append(int(d["state"][i]))
         delays.append((start[i] - sent[first]) / 1e6)
-    return {"release_to_hold_ms": delays, "hold_in_that_cycle": all(s == HOLD for s in states)}
+    # decoupled in the very cycle that took the release: HOLD (or IDLE, had a stall of the
+    # link before it already let the torque go)
+    return {"release_to_hold_ms": delays,
+            "decoupled_in_that_cycle": all(s != ENGAGED for s in states),
+            "hold_in_that_cycle": sum(s == HOLD for s in states)}
 
 
 def main() -> int:
@@ -175,13 +184,16 @@ def main() -> int:
     parser.add_argument("--runs", type=int, default=3)
     parser.add_argument("--flood-s", type=float, default=3.0)
     parser.add_argument("--releases", type=int, default=20)
+    parser.add_argument("--realtime", action="store_true",
+                        help="both loops SCHED_FIFO 40 on CPUs 1 and 0, as the deploy units run "
+                        "them (root)")
     parser.add_argument("--json", metavar="FILE")
     args = parser.parse_args()
     runs = []
     for i in range(args.runs):
         with tempfile.TemporaryDirectory(prefix="twoport-safety-") as tmp:
-            run = flood_run(Path(tmp), args.flood_s)
-            run |= release_run(Path(tmp), args.releases)
+            run = flood_run(Path(tmp), args.flood_s, args.realtime)
+            run |= release_run(Path(tmp), args.releases, args.realtime)
         runs.append(run)
         print(f"run {i + 1}: " + json.dumps(run, default=float), flush=True)
 
@@ -203,8 +215,9 @@ def main() -> int:
     delays = [d for r in runs for d in r["release_to_hold_ms"]]
     print(f"  dead-man release -> HOLD   p50 {np.median(delays):.2f} ms, p90 "
           f"{np.percentile(delays, 90):.2f} ms, max {max(delays):.2f} ms over {len(delays)} "
-          f"releases; HOLD in the cycle that took the release: "
-          f"{all(r['hold_in_that_cycle'] for r in runs)}")
+          f"releases; decoupled in the cycle that took the release: "
+          f"{all(r['decoupled_in_that_cycle'] for r in runs)} (HOLD in "
+          f"{sum(r['hold_in_that_cycle'] for r in runs)}, the rest IDLE already)")
     if args.json:
         Path(args.json).write_text(json.dumps(runs, indent=2, default=float))
     return 0
