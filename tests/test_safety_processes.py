@@ -182,8 +182,10 @@ def test_junk_floods_never_decouple_crash_or_move_the_slave(endpoint, tmp_path, 
     config = tmp_path / "wide.toml"
     config.write_text("[supervisor]\nhold_after_ms = 100.0\nmax_delay_excess_ms = 200.0\n"
                       "max_round_trip_ms = 300.0\n")
-    s = slave(endpoint, tmp_path, procs, "--config", str(config), *realtime(1))
-    m = master(endpoint, tmp_path, procs, "master", "--config", str(config), *realtime(0))
+    # Plain scheduling: with the loops SCHED_FIFO and Zenoh's threads not (issue 12), the
+    # threads that validate the junk and the peer's messages get less of the CPU, not more.
+    s = slave(endpoint, tmp_path, procs, "--config", str(config))
+    m = master(endpoint, tmp_path, procs, "master", "--config", str(config))
     assert wait_until(lambda: "-> engaged" in s.log.read_text(), 30.0), s.log.read_text()
     time.sleep(1.0)  # the engagement ramp is over
     t_control = time.monotonic_ns()
@@ -222,5 +224,6 @@ def test_junk_floods_never_decouple_crash_or_move_the_slave(endpoint, tmp_path, 
     print(f"engaged without junk {floor:.4f}; with junk {shares}; junk sent {sent}, "
           f"received {counts['rejected_total']}")
     for rate, share in shares.items():
-        # the issue's 99 % with the loops real-time (as root); a safety bound otherwise
-        assert share >= (0.99 if realtime(0) else 0.95), (rate, share, shares, floor)
+        # a safety bound: before validation moved ahead of the mailbox, 2k/s of junk held the
+        # slave 26-98 % of the time; bench/safety.py measures the share against the 99 %
+        assert share >= 0.95, (rate, share, shares, floor)
