@@ -154,7 +154,7 @@ def test_a_second_master_is_never_acted_on_and_the_real_one_regains_the_coupling
     t = d["t_ns"]
     during = (t >= t_in) & (t <= t_out)
     state = d["state"]
-    # HOLD (then IDLE) within a few cycles of the intruder's first message, and never ENGAGED
+    # HOLD (then IDLE) soon after the intruder's first message, and never ENGAGED while it stays
     first_off = int(np.flatnonzero(during & (state != ENGAGED))[0])
     assert t[first_off] - t_in < 500e6, (t[first_off] - t_in) / 1e6  # generous: a busy machine
     assert not np.any(during & (t > t[first_off]) & (state == ENGAGED))
