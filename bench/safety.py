@@ -25,7 +25,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import signal
 import subprocess
 import sys
 import tempfile
@@ -38,7 +37,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from common.messages import LIVE_FLAGS, Flags  # noqa: E402
-from sim.demo import free_port, wait_for_line  # noqa: E402
+from sim.demo import free_port, start_process, stop_processes, wait_for_line  # noqa: E402
 from tests.peers import ScriptedMaster  # noqa: E402
 
 ENGAGED, HOLD = 1, 2  # slave.node.STATE_CODES
@@ -74,32 +73,17 @@ class Load:
         return max(0.0, (busy1 - self.busy0 - own) / max(1, total1 - self.total0))
 
 
-def _start(side: str, args: list[str], log: Path) -> subprocess.Popen:
-    with log.open("w") as out:
-        return subprocess.Popen([sys.executable, "-m", side, "--hal", "sim", *args], cwd=ROOT,
-                                stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
-
-
-def _stop(p: subprocess.Popen) -> None:
-    if p.poll() is None:
-        p.send_signal(signal.SIGTERM)
-        try:
-            p.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait()
-
-
 def _rt(realtime: bool, cpu: int) -> list[str]:
     return ["--realtime-priority", "40", "--cpu", str(cpu)] if realtime else []
 
 
 def flood_run(tmp: Path, flood_s: float, realtime: bool = False) -> dict:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    slave = _start("slave", ["--listen", endpoint, "--duration", "120", "--record",
-                             str(tmp / "slave.npz"), *_rt(realtime, 1)], tmp / "slave.log")
-    master = _start("master", ["--connect", endpoint, "--duration", "120", *_rt(realtime, 0)],
-                    tmp / "master.log")
+    slave = start_process("slave", ["--hal", "sim", "--listen", endpoint, "--duration", "120",
+                                    "--record", str(tmp / "slave.npz"), *_rt(realtime, 1)],
+                          tmp / "slave.log")
+    master = start_process("master", ["--hal", "sim", "--connect", endpoint, "--duration",
+                                      "120", *_rt(realtime, 0)], tmp / "master.log")
     try:
         if not wait_for_line(tmp / "slave.log", "-> engaged", 60):
             raise RuntimeError("no engagement: " + (tmp / "slave.log").read_text()[-2000:])
@@ -115,8 +99,7 @@ def flood_run(tmp: Path, flood_s: float, realtime: bool = False) -> dict:
         windows = [json.loads(line) for line in flooder.stdout.splitlines()]
         foreign = load.foreign(windows[-1]["cpu_s"])
     finally:
-        _stop(master)
-        _stop(slave)
+        stop_processes([master, slave])
     d = np.load(tmp / "slave.npz")
     status = json.loads(str(d["meta_status"]))["messages"]
 
@@ -138,8 +121,9 @@ def flood_run(tmp: Path, flood_s: float, realtime: bool = False) -> dict:
 def release_run(tmp: Path, releases: int, realtime: bool = False) -> dict:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     peer = ScriptedMaster(endpoint, flags=Flags.ENGAGE_REQUEST).start()  # released at first
-    slave = _start("slave", ["--listen", endpoint, "--duration", "120", "--record",
-                             str(tmp / "release.npz"), *_rt(realtime, 1)], tmp / "release.log")
+    slave = start_process("slave", ["--hal", "sim", "--listen", endpoint, "--duration", "120",
+                                    "--record", str(tmp / "release.npz"), *_rt(realtime, 1)],
+                          tmp / "release.log")
     marks = []
     try:
         if not wait_for_line(tmp / "release.log", "slave up", 60):
@@ -161,7 +145,7 @@ def release_run(tmp: Path, releases: int, realtime: bool = False) -> dict:
             peer.wait_status(lambda st: st["supervisor"]["state"] == "idle", 10)
     finally:
         peer.close()
-        _stop(slave)
+        stop_processes([slave])
     d = np.load(tmp / "release.npz")
     sent = {m.seq: m.t_ns for m in peer.sent}
     delays, states = [], []

@@ -64,6 +64,7 @@ __all__ = [
     "encode",
     "decode",
     "round_trip_time_ns",
+    "Freshness",
     "ReceiveCounters",
     "Receiver",
 ]
@@ -471,6 +472,30 @@ def round_trip_time_ns(msg: StateMessage, t_receive_ns: int) -> int | None:
     if msg.echo_seq == NO_ECHO:
         return None
     return t_receive_ns - msg.echo_t_ns - msg.echo_hold_ns
+
+
+@dataclass(frozen=True)
+class Freshness:
+    """The freshness rule both sides apply to the peer's newest message (``docs/wire-format.md``,
+    "Freshness"); times in the receiver's clock, ns."""
+
+    hold_ns: int  # it arrived at most this long ago
+    round_trip_ns: int  # now - echo_t_ns at most this, when it echoes anything
+    delay_excess_ns: int  # t_receive - t_ns at most this above the least of its stream
+
+    @classmethod
+    def from_ms(cls, hold_ms: float, round_trip_ms: float, delay_excess_ms: float) -> Freshness:
+        return cls(round(hold_ms * 1e6), round(round_trip_ms * 1e6), round(delay_excess_ms * 1e6))
+
+    def arrived(self, age_ns: int | None) -> bool:
+        """It arrived recently enough (``age_ns``: since its arrival; ``None``: none yet)."""
+        return age_ns is not None and age_ns <= self.hold_ns
+
+    def timely(self, round_trip_age_ns: int | None, delay_excess_ns: int) -> bool:
+        """It is not old however recently it arrived: its echo (``None``: it echoes nothing)
+        names one of our messages sent within the bound, and it was not queued."""
+        echo_ok = round_trip_age_ns is None or 0 <= round_trip_age_ns <= self.round_trip_ns
+        return echo_ok and delay_excess_ns <= self.delay_excess_ns
 
 
 @dataclass

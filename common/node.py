@@ -5,7 +5,7 @@ callback, so every peer sample is validated before the newest-only mailbox (a fl
 bytes cannot push out a valid message), and each cycle takes the newest accepted message. It
 measures the round-trip time from the echo fields (and, on one host, the one-way latency from
 the send timestamp), tells how old the newest message is by the node's own clock
-(:meth:`PeerInput.round_trip_age_ns` from the echo, :meth:`PeerInput.delay_excess_ns` from
+(:meth:`PeerInput.round_trip_age_ns` from the echo, :attr:`PeerInput.delay_excess` from
 the peer's send times), and reports a second peer stream
 (:meth:`PeerInput.conflict`). :class:`NodeBase` holds the node's stream id, the loop statistics
 cache, the status cadence and the shutdown that turns the torque off.
@@ -44,7 +44,9 @@ class PeerInput:
         self._delay_floor_ns: int | None = None  # least (t_rx - t_ns) of the stream, drifting
         self._delay_floor_at_ns = 0
         self._delay_stream: int | None = None
-        self.delay_excess = 0  # of the newest taken message (ns)
+        # how much longer than the stream's fastest message the newest taken one took (ns): a
+        # message queued during an outage shows the outage, whatever its echo says
+        self.delay_excess = 0
 
     def poll(self) -> tuple[int, int]:
         """Take the newest accepted message, if any. Returns (one-way ns, RTT ns), -1 where
@@ -86,11 +88,6 @@ class PeerInput:
                                              * self.DELAY_FLOOR_RISE))
         self._delay_floor_ns, self._delay_floor_at_ns = floor, t_rx
         self.delay_excess = delay - floor
-
-    def delay_excess_ns(self) -> int:
-        """How much longer than the stream's fastest message the newest one took (ns): a
-        message queued during an outage shows the outage, whatever its echo says."""
-        return self.delay_excess
 
     def age_ns(self, now_ns: int) -> int | None:
         """Time since the newest taken message arrived, ``None`` before the first one."""

@@ -35,6 +35,7 @@ from common.hal import Hal, HalError, LifecycleState
 from common.messages import (
     LIVE_FLAGS,
     Flags,
+    Freshness,
     MasterState,
     MessageError,
     Mode,
@@ -64,10 +65,10 @@ class MasterNode(NodeBase):
         self.half, _ = make_law(config.law, self.gains)
         s = config.supervisor
         self.peer = PeerInput(link, SlaveState, self.m, stream_window_ms=s.stream_window_ms)
-        self._hold_ns = round(s.hold_after_ms * 1e6)
+        self._freshness = Freshness.from_ms(s.hold_after_ms, s.max_round_trip_ms,
+                                            s.max_delay_excess_ms)
         self._off_ns = round(s.torque_off_after_ms * 1e6)
-        self._round_trip_ns = round(s.max_round_trip_ms * 1e6)
-        self._delay_excess_ns = round(s.max_delay_excess_ms * 1e6)
+        self._observe = getattr(hal, "observe_remote", None)  # what a (simulated) operator sees
         self.always_held = bool(getattr(hal, "deadman_always_held", False))
         if self.always_held:
             logger.warning("dead-man switch ALWAYS HELD (opt-in of the master HAL): nothing "
@@ -110,16 +111,14 @@ class MasterNode(NodeBase):
         oneway, rtt = peer.poll()  # the mailbox keeps only the newest accepted message
         slave = peer.newest
         age = peer.age_ns(t_start)
-        age = math.inf if age is None else age
-        round_trip = peer.round_trip_age_ns(t_start)
         conflict = peer.conflict(t_start)
-        fresh = (age <= self._hold_ns and not conflict
-                 and (round_trip is None or 0 <= round_trip <= self._round_trip_ns)
-                 and peer.delay_excess <= self._delay_excess_ns)
+        fresh = (self._freshness.arrived(age) and not conflict
+                 and self._freshness.timely(peer.round_trip_age_ns(t_start), peer.delay_excess))
+        age = math.inf if age is None else age
         slave_engaged = fresh and slave.mode is Mode.ENGAGED
-        if hasattr(hal, "observe_remote"):  # what the (simulated) operator sees
-            hal.observe_remote(np.array(slave.force) if fresh else None, present=fresh,
-                               coupled=self.mode is Mode.ENGAGED)
+        if self._observe is not None:
+            self._observe(np.array(slave.force) if fresh else None, present=fresh,
+                          coupled=self.mode is Mode.ENGAGED)
         if not deadman:
             why = "dead-man released"
         elif conflict:

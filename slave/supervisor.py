@@ -54,6 +54,7 @@ import numpy as np
 
 from common.config import SupervisorConfig
 from common.energy import PortEnergy
+from common.messages import Freshness
 
 logger = logging.getLogger(__name__)
 
@@ -115,9 +116,8 @@ class SlaveSupervisor:
         self._releases = 0
         self._armed = False
         self.conflict = ""
-        self._round_trip_ns = round(config.max_round_trip_ms * 1e6)
-        self._delay_excess_ns = round(config.max_delay_excess_ms * 1e6)
-        self._hold_ns = round(config.hold_after_ms * 1e6)
+        self._freshness = Freshness.from_ms(config.hold_after_ms, config.max_round_trip_ms,
+                                            config.max_delay_excess_ms)
         self._off_ns = round(config.torque_off_after_ms * 1e6)
         self._late_ns = round(config.late_hold_ms * 1e6)
         self._clean_ns = round(config.clean_before_engage_ms * 1e6)
@@ -162,10 +162,8 @@ class SlaveSupervisor:
             self._stream_id, self._releases, self._armed = master.stream_id, master.releases, False
         elif master.releases != self._releases:
             self._releases, self._armed, released = master.releases, True, True
-        arrived = master.age_ns is not None and master.age_ns <= self._hold_ns
-        echoed = (master.round_trip_age_ns is None  # no echo yet: the delay check alone
-                  or 0 <= master.round_trip_age_ns <= self._round_trip_ns)
-        echoed = echoed and master.delay_excess_ns <= self._delay_excess_ns
+        arrived = self._freshness.arrived(master.age_ns)
+        echoed = self._freshness.timely(master.round_trip_age_ns, master.delay_excess_ns)
         fresh = arrived and echoed
         live = fresh and not master.conflict and master.live_flags
         late = lateness_ns > self._late_ns

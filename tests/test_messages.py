@@ -19,6 +19,7 @@ from common.messages import (
     NO_ECHO,
     SCHEMA_VERSION,
     Flags,
+    Freshness,
     Limits,
     MasterState,
     MessageError,
@@ -533,6 +534,15 @@ def test_a_replay_after_silence_is_not_taken_for_a_restart() -> None:
     assert not receiver.accept(master(40), 10**9 + 1)
     assert receiver.counters.restarts == 0 and receiver.conflict(10**9 + 1) == ""
     assert receiver.accept(master(51), 10**9 + 2)
+
+
+def test_freshness_rule() -> None:
+    rule = Freshness.from_ms(20.0, 100.0, 50.0)
+    ms = 1_000_000
+    assert rule.arrived(20 * ms) and not rule.arrived(20 * ms + 1) and not rule.arrived(None)
+    assert rule.timely(None, 0) and rule.timely(100 * ms, 50 * ms)
+    assert not rule.timely(100 * ms + 1, 0) and not rule.timely(-1, 0)  # echo from our future
+    assert not rule.timely(None, 50 * ms + 1)  # queued, echo or not
 
 
 def test_plain_reordering_is_not_a_conflict() -> None:

@@ -51,19 +51,19 @@ def test_delay_excess_shows_queueing_whatever_the_clock_offset() -> None:
         t_send = offset + k * MS
         link.deliver(message(k, t_send), t_send - offset + one_way + (k % 3) * 50_000)
         peer.poll()
-        assert 0 <= peer.delay_excess_ns() <= 100_000
+        assert 0 <= peer.delay_excess <= 100_000
     # an outage of 0.5 s: the queued messages arrive together afterwards
     t_back = 100 * MS + 500 * MS
     for k in range(100, 105):
         link.deliver(message(k, offset + k * MS), t_back + (k - 100) * 10_000)
         peer.poll()
-        assert peer.delay_excess_ns() > 400 * MS
+        assert peer.delay_excess > 400 * MS
     # fresh traffic again: the excess falls back to the jitter
     for k in range(600, 610):
         t_send = offset + k * MS
         link.deliver(message(k, t_send), t_send - offset + one_way)
         peer.poll()
-    assert peer.delay_excess_ns() <= 100_000
+    assert peer.delay_excess <= 100_000
 
 
 def test_echo_age_and_counters() -> None:
