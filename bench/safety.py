@@ -6,7 +6,8 @@ Each run starts ``python -m slave --hal sim`` and ``python -m master --hal sim``
 1. **Junk floods** on ``teleop/<robot>/master/state`` from a process of its own at nice 19 (an
    attacker's CPU is not the slave's): a window without junk (the floor), then 2,000/s,
    10,000/s and as fast as one publisher can send, ``--flood-s`` each. Per window: the share of
-   slave cycles ENGAGED, and the rate the flooder sent. Zenoh's DROP congestion control
+   deadlines whose cycle ran ENGAGED (a skipped deadline counts as not engaged), and the rate
+   the flooder sent. Zenoh's DROP congestion control
    discards most of the unpaced flood on the way; the slave's status counts what it received:
    ``received == accepted + rejected`` is checked.
 2. **Dead-man release to HOLD**: a second slave with a scripted master (``tests/peers.py``)
@@ -103,9 +104,13 @@ def flood_run(tmp: Path, flood_s: float, realtime: bool = False) -> dict:
     d = np.load(tmp / "slave.npz")
     status = json.loads(str(d["meta_status"]))["messages"]
 
+    period_ns = float(d["meta_period"]) * 1e9
+
     def engaged(t0: int, t1: int) -> float:
+        """ENGAGED cycles per deadline of the window: a skipped deadline counts as missed."""
         window = (d["t_ns"] >= t0) & (d["t_ns"] <= t1)
-        return float(np.mean(d["state"][window] == ENGAGED))
+        deadlines = max(1, round((t1 - t0) / period_ns))
+        return min(1.0, float(np.sum(d["state"][window] == ENGAGED)) / deadlines)
 
     result = {"floor": {"engaged": engaged(*floor)}, "foreign_load": foreign,
               "received": status["received"], "accepted": status["accepted"],
