@@ -23,7 +23,7 @@ import sys
 
 import msgpack
 
-from common import cli
+from common import cli, recording
 from common import hal as hal_registry
 from common.config import ConfigError, load_node_config
 from common.rtloop import RateLoop, configure_realtime
@@ -105,7 +105,6 @@ def build_parser(side: str) -> argparse.ArgumentParser:
     parser.add_argument("--config", metavar="FILE", help="node config (TOML); [sim] for --hal sim")
     parser.add_argument("--robot", help="robot name (model and key namespace teleop/<robot>/)")
     parser.add_argument("--duration", type=cli.positive, metavar="S", help="stop after S seconds")
-    parser.add_argument("--record", metavar="FILE", help="save per-cycle data (.npz) at exit")
     parser.add_argument("--realtime-priority", type=int, metavar="N",
                         help="SCHED_FIFO priority (needs CAP_SYS_NICE; warns otherwise)")
     parser.add_argument("--cpu", type=int, action="append", metavar="N",
@@ -116,6 +115,7 @@ def build_parser(side: str) -> argparse.ArgumentParser:
                         "more is tighter timing on an idle core, 0 saves CPU)")
     parser.add_argument("--log-level", default="INFO",
                         choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    recording.add_arguments(parser)
     add_zenoh_arguments(parser)
     add_hal_arguments(parser, side)
     return parser
@@ -201,7 +201,8 @@ def _run(side, node_class, parser, args, phase) -> int:
             config = dataclasses.replace(config, robot=args.robot)
             config.validate()
         settings = ZenohSettings.from_args(args, Side(side))
-    except (ConfigError, TransportConfigError) as exc:
+        record_options = recording.options_from_args(args)
+    except (ConfigError, TransportConfigError, ValueError) as exc:
         parser.error(str(exc))
     try:
         hal = hal_from_args(side, parser, args, config, sim_scenario)
@@ -219,15 +220,24 @@ def _run(side, node_class, parser, args, phase) -> int:
         except (TransportError, TransportConfigError) as exc:
             print(f"error: {exc}", file=sys.stderr)
             return 2
-        capacity = 0
-        if args.record:
-            capacity = int((args.duration or 600.0) / config.control.period) + 1000
         try:
-            node = node_class(config, hal, link, record_capacity=capacity)
+            node = node_class(config, hal, link)
         except (ConfigError, hal_registry.HalError, ValueError) as exc:
             # e.g. gains that break MBFC's discrete passivity bound, refused at construction
             print(f"error: {exc}", file=sys.stderr)
             return 2
+        if record_options.enabled:
+            try:  # the file and the live server open now; each cycle is handed over
+                node.recorder = recording.Recording(
+                    side, node.record_topics, record_options, config.control.period,
+                    metadata={"side": side, "robot": config.robot, "law": config.law,
+                              "mbfc": config.mbfc, "period": config.control.period,
+                              "hal": args.hal})
+            except (OSError, RuntimeError, ValueError) as exc:  # e.g. the live port is taken
+                print(f"error: recording: {exc}", file=sys.stderr)
+                node.shutdown()
+                node = None
+                return 2
         loop = RateLoop(node.step, config.control.period, history=2000,
                         spin_s=args.spin_us * 1e-6)
         node.loop = loop
@@ -267,8 +277,7 @@ def _serve(side, config, args, hal, link, node, loop, settings, phase) -> int:
         link.close()
         logger.info("%s stopped: %d cycles, %d late, %d missed, p99 lateness %.0f us",
                     side, stats.cycles, stats.late, stats.missed, stats.p99_lateness_us)
-        if args.record and node.recorder is not None:
-            meta = {"side": side, "period": config.control.period, **extra_meta,
-                    "loop": json.dumps(stats.to_dict()), "status": json.dumps(node.status())}
-            node.recorder.save(args.record, **meta)
+        if node.recorder is not None:  # everything queued is written, the files finished
+            node.recorder.close(**extra_meta, loop=json.dumps(stats.to_dict()),
+                                status=json.dumps(node.status()))
     return code

@@ -31,6 +31,7 @@ import time
 import msgpack
 import numpy as np
 
+from common import recording
 from common.config import NodeConfig
 from common.hal import Hal, HalError, LifecycleState
 from common.link import PeerLink
@@ -46,7 +47,6 @@ from common.messages import (
 )
 from common.node import NodeBase, PeerInput
 from common.passivity import CouplingPassivity
-from common.recording import Recorder
 from common.teleop import PeerSignals, make_law
 
 logger = logging.getLogger(__name__)
@@ -60,8 +60,7 @@ class MasterNode(NodeBase):
     REREQUEST_AFTER_S = 1.0  # always-held dead-man: re-request after this long unanswered (s)
     REREQUEST_GAP_S = 0.02  # ... by clearing ENGAGE_REQUEST for this long (s)
 
-    def __init__(self, config: NodeConfig, hal: Hal, link: PeerLink, record_capacity: int = 0,
-                 clock=time.monotonic_ns):
+    def __init__(self, config: NodeConfig, hal: Hal, link: PeerLink, clock=time.monotonic_ns):
         super().__init__(config, hal, link, clock)
         self.m = hal.n
         self.half, _ = make_law(config.law, self.gains)
@@ -88,16 +87,9 @@ class MasterNode(NodeBase):
         self.cycles = 0
         self.engagements = 0
         self.status_every = max(1, round(1.0 / (s.status_rate_hz * self.dt)))
-        self.recorder = None
-        if record_capacity:
-            m = self.m
-            self.recorder = Recorder(record_capacity, {
-                "t_ns": (), "lateness_ns": (), "compute_ns": (), "mode": (), "x": (m,),
-                "xdot": (m,), "F_cm": (m,), "F_h_true": (m,), "x_s": (m,), "F_e": (m,),
-                "peer_seq": (), "rtt_ns": (), "oneway_ns": (), "coupling_J": (),
-                "coupling_pc_active": (),
-                "coupling_port_J": (),
-            })
+        # what a recording of this node holds (common.recording; see the slave node)
+        self.record_topics = recording.master_topics(self.m)
+        self.recorder: recording.Recording | None = None
 
     def start(self) -> None:
         if self.hal.state is LifecycleState.UNCONFIGURED:
@@ -185,19 +177,25 @@ class MasterNode(NodeBase):
             logger.error("not publishing an invalid master state: %s", exc)
         self.seq += 1
         self.cycles += 1
+        recorder = self.recorder
         if self.cycles % self.status_every == 0:
-            self.link.publish_status(msgpack.packb(self.status(), use_bin_type=True))
-        if self.recorder is not None:
+            status = self.status()
+            self.link.publish_status(msgpack.packb(status, use_bin_type=True))
+            if recorder is not None:
+                recorder.add_status(t_deadline_ns, status)
+        if recorder is not None:
             truth = getattr(hal, "truth", None)
-            self.recorder.add(
-                t_ns=t_deadline_ns, lateness_ns=t_start - t_deadline_ns,
-                compute_ns=self.clock() - t_start, mode=int(self.mode), x=x_m, xdot=xd_m,
-                F_cm=F_cm, F_h_true=np.nan if truth is None else truth,
+            recorder.add(
+                t_ns=t_deadline_ns, cycle=cycle, lateness_ns=t_start - t_deadline_ns,
+                compute_ns=self.clock() - t_start, mode=int(self.mode), x=x_m.copy(),
+                xdot=xd_m.copy(), F_cm=F_cm, F_h_true=np.nan if truth is None else truth.copy(),
                 x_s=np.nan if slave is None else np.array(slave.x),
                 F_e=np.nan if slave is None else np.array(slave.force),
                 peer_seq=-1 if slave is None else slave.seq, rtt_ns=rtt, oneway_ns=oneway,
                 coupling_J=coupling.observed_J, coupling_pc_active=coupling.active,
-                coupling_port_J=coupling.port.net,
+                coupling_port_J=coupling.port.net, coupling_passed_J=coupling.passed_J,
+                peer_passed_J=np.nan if slave is None else slave.energy_passed_J,
+                deadman=deadman,
             )
 
     def _flags(self, t_ns: int, deadman: bool, slave_engaged: bool) -> Flags:
@@ -234,4 +232,5 @@ class MasterNode(NodeBase):
             "coupling": self.coupling.status(),
             "messages": self.peer.counters(),
             "loop": self.loop_stats(),
+            "recording": None if self.recorder is None else self.recorder.counters(),
         }

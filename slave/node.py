@@ -39,6 +39,7 @@ import msgpack
 import numpy as np
 
 from common import model as robot_model
+from common import recording
 from common.config import NodeConfig
 from common.hal import Hal, HalError, LifecycleState
 from common.link import PeerLink
@@ -54,7 +55,6 @@ from common.messages import (
 )
 from common.node import NodeBase, PeerInput
 from common.passivity import CouplingPassivity
-from common.recording import Recorder
 from common.teleop import PeerSignals, make_law
 from slave.supervisor import MasterView, SlaveSupervisor, SupervisorState
 
@@ -79,12 +79,10 @@ class SlaveNode(NodeBase):
         hal: a configured-or-not slave HAL (configured here).
         link: the slave's end of the link (:class:`common.link.PeerLink`): the Zenoh
             ``common.transport.Link``, or ``sim.network.SimulatedLink`` in lockstep.
-        record_capacity: cycles to record (0: no recording).
         clock: the node's clock, integer ns (monotonic; ``sim.network.SimClock`` in lockstep).
     """
 
-    def __init__(self, config: NodeConfig, hal: Hal, link: PeerLink, record_capacity: int = 0,
-                 clock=time.monotonic_ns):
+    def __init__(self, config: NodeConfig, hal: Hal, link: PeerLink, clock=time.monotonic_ns):
         super().__init__(config, hal, link, clock)
         c = config.control
         self.model = robot_model.load(config.robot)
@@ -116,18 +114,10 @@ class SlaveNode(NodeBase):
         self.port_torque = np.zeros(self.model.nv)
         self._no_torque = np.zeros(self.model.nv)  # read-only: the port torque when none went
         self._no_torque.flags.writeable = False
-        self.recorder = None
-        if record_capacity:
-            n, m = self.model.nv, self.m
-            self.recorder = Recorder(record_capacity, {
-                "t_ns": (), "lateness_ns": (), "compute_ns": (), "phase_ns": (5,),
-                "state": (), "torque_on": (), "x": (m,),
-                "xdot": (m,), "F_e": (m,), "F_cs": (m,), "tau": (n,), "peer_seq": (),
-                "rtt_ns": (), "oneway_ns": (), "ramp": (), "x_m": (m,), "F_e_true": (3,),
-                "x_true": (3,), "slave_port_J": (), "environment_J": (),
-                "coupling_J": (), "coupling_pc_active": (),
-                "coupling_port_J": (),
-            })
+        # what a recording of this node holds; a common.recording.Recording set here gets
+        # each cycle's numbers (one call, a hand-over to its writer thread)
+        self.record_topics = recording.slave_topics(self.model.nv, self.m)
+        self.recorder: recording.Recording | None = None
 
     # -- start-up ---------------------------------------------------------------------------
     def start(self) -> None:
@@ -279,23 +269,30 @@ class SlaveNode(NodeBase):
         t_publish = self.clock()
         self.seq += 1
         self.cycles += 1
+        recorder = self.recorder
         if self.cycles % self.status_every == 0:
-            self.link.publish_status(msgpack.packb(self.status(), use_bin_type=True))
-        if self.recorder is not None:
+            status = self.status()
+            self.link.publish_status(msgpack.packb(status, use_bin_type=True))
+            if recorder is not None:
+                recorder.add_status(t_deadline_ns, status)
+        if recorder is not None:
             truth = getattr(hal, "truth", None)
-            self.recorder.add(
-                t_ns=t_deadline_ns, lateness_ns=lateness, compute_ns=t_publish - t_start,
+            recorder.add(
+                t_ns=t_deadline_ns, cycle=cycle, q=q.copy(), v=v.copy(), lateness_ns=lateness,
+                compute_ns=t_publish - t_start,
                 phase_ns=(t_read - t_start, t_law - t_read, t_mbfc - t_law, t_write - t_mbfc,
                           t_publish - t_write),
                 state=STATE_CODES[sup.state], torque_on=hal.state is LifecycleState.ACTIVE,
                 x=x_s, xdot=xd_s, F_e=F_e, F_cs=F_cs, tau=tau,
                 peer_seq=-1 if master is None else master.seq, rtt_ns=rtt, oneway_ns=oneway,
                 ramp=ramp, x_m=np.nan if master is None else np.array(master.x) - self.offset,
-                F_e_true=np.nan if truth is None else truth.F_e_world,
-                x_true=np.nan if truth is None else truth.tool_position,
+                F_e_true=np.nan if truth is None else truth.F_e_world.copy(),
+                x_true=np.nan if truth is None else truth.tool_position.copy(),
                 slave_port_J=sup.slave_port.net, environment_J=sup.environment_port.net,
-                coupling_J=self.coupling.observed_J, coupling_pc_active=self.coupling.active,
-                coupling_port_J=self.coupling.port.net,
+                coupling_J=coupling.observed_J, coupling_pc_active=coupling.active,
+                coupling_port_J=coupling.port.net, coupling_passed_J=coupling.passed_J,
+                peer_passed_J=np.nan if master is None else master.energy_passed_J,
+                passivity_active=sup.passivity_active,
             )
 
     # -- status --------------------------------------------------------------------------------
@@ -317,4 +314,5 @@ class SlaveNode(NodeBase):
                 "out": self.peer.newest.energy_out_J},
             "messages": self.peer.counters(),
             "loop": self.loop_stats(),
+            "recording": None if self.recorder is None else self.recorder.counters(),
         }
