@@ -583,7 +583,8 @@ class Recording:
 def load(path: str | Path) -> dict[str, np.ndarray]:
     """A recording as one array per field (rows in ``seq`` order) plus ``meta_*`` entries: an
     ``.npz`` as saved, or the MCAP file(s) of :func:`recording_files` (read with the ``mcap``
-    package). MCAP status messages are in ``meta_status`` (the last one) as JSON text."""
+    package), with each cycle's message log time as ``log_time_ns``. Without a closing
+    metadata record (a node killed), ``meta_status`` is its last status message (JSON text)."""
     path = Path(path)
     if path.suffix == ".npz":
         with np.load(path, allow_pickle=False) as data:
@@ -591,18 +592,21 @@ def load(path: str | Path) -> dict[str, np.ndarray]:
     from mcap.reader import make_reader
 
     rows: dict[str, dict[int, dict]] = collections.defaultdict(dict)
+    log_times: dict[int, int] = {}
     meta: dict[str, str] = {}
+    side = None
     status = None
     for file in recording_files(path):
         with file.open("rb") as fh:
             reader = make_reader(fh)
             for _, channel, message in reader.iter_messages(log_time_order=False):
-                topic = channel.topic.rsplit("/", 1)[-1]
+                side, topic = channel.topic.strip("/").rsplit("/", 1)
                 body = json.loads(message.data)
                 if topic == "status":
                     status = message.data.decode()
                 elif topic != "recording":
                     rows[topic][body["seq"]] = body
+                    log_times.setdefault(body["seq"], message.log_time)
             for record in reader.iter_metadata():
                 if record.name == METADATA_NAME:
                     meta.update(record.metadata)
@@ -618,6 +622,9 @@ def load(path: str | Path) -> dict[str, np.ndarray]:
             if array.dtype == object:  # nulls (unknown values, or a topic missing a cycle)
                 array = np.array(values, dtype=float)
             out[key] = array
+    out["log_time_ns"] = np.array([log_times[q] for q in seqs], dtype=np.int64)
+    if side is not None:
+        meta.setdefault("side", side)
     for key, value in meta.items():  # numbers as numbers, as an .npz holds them
         try:
             out[f"meta_{key}"] = np.asarray(float(value))

@@ -323,6 +323,12 @@ def main(argv: list[str] | None = None) -> int:
     dev.add_argument("--record", metavar="FILE", help="save the plant's ground truth at each "
                      "sample (.npz) at exit (the first 600 s, or --duration)")
     dev.set_defaults(func=_can_devices)
+    from sim import plot as plot_command
+
+    plot = sub.add_parser("plot", help="the impact figure (forces, positions, energy; HOLD and "
+                          "IDLE shaded) of any recording: python -m slave/master --record")
+    plot_command.add_arguments(plot)
+    plot.set_defaults(func=plot_command.run)
     args = parser.parse_args(argv)
     args.argv = list(sys.argv[1:] if argv is None else argv)
     if getattr(args, "jobs", 1) < 1:

@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from common.recording import load as load_recording
 from sim.config import load_config
 from sim.experiments import compute_metrics, json_safe  # noqa: F401 - re-exported
 
@@ -94,11 +95,11 @@ def _percentiles(values: np.ndarray, scale: float = 1e-3) -> dict:
 
 def analyze(slave_npz: Path, master_npz: Path, duration: float,
             truth_npz: Path | None = None) -> dict:
-    """The demo summary from the two recordings (module docstring). ``truth_npz`` is the
+    """The demo summary from the two recordings (module docstring; MCAP or ``.npz``, read by
+    :func:`common.recording.load`). ``truth_npz`` is the
     device emulators' ground truth (``python -m sim can-devices --record``), for a slave on
     ``--hal can`` whose own recording has none: it is taken at the slave's cycle times."""
-    s = dict(np.load(slave_npz, allow_pickle=False))
-    m = dict(np.load(master_npz, allow_pickle=False))
+    s, m = load_recording(slave_npz), load_recording(master_npz)
     if truth_npz is not None:
         truth = dict(np.load(truth_npz, allow_pickle=False))
         if truth["t_ns"].size < 2:
@@ -263,7 +264,7 @@ def run_demo(duration: float = 5.0, out: Path | None = None, port: int | None = 
     hardware = str(hardware or DEFAULT_CAN_HARDWARE)
     with tempfile.TemporaryDirectory(prefix="twoport-demo-") as tmp:
         tmp = Path(tmp)
-        slave_rec, master_rec = tmp / "slave.npz", tmp / "master.npz"
+        slave_rec, master_rec = tmp / "slave.mcap", tmp / "master.mcap"
         slave_log, master_log = tmp / "slave.log", tmp / "master.log"
         devices_rec, devices_log = tmp / "devices.npz", tmp / "devices.log"
         procs: list[subprocess.Popen] = []

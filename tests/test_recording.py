@@ -381,3 +381,19 @@ def test_a_slave_process_streams_its_recording_while_it_runs(tmp_path):
     assert int(metadata["twoport"]["cycles_written"]) == len(seq)
     status = json.loads(metadata["twoport"]["status"])
     assert status["recording"]["dropped"] == 0
+
+
+# -- plot ----------------------------------------------------------------------------------------
+def test_sim_plot_draws_a_rotated_slave_and_a_master_recording(tmp_path):
+    run_recorded(1500, RecordingOptions(path=str(tmp_path / "slave.mcap"), rotate_s=0.5),
+                 RecordingOptions(path=str(tmp_path / "master.npz")))
+    out = tmp_path / "plots"
+    result = subprocess.run([sys.executable, "-m", "sim", "plot", str(tmp_path / "slave.mcap"),
+                             str(tmp_path / "master.npz"), "--out", str(out)], cwd=ROOT,
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    png = out / "slave_master.png"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 20_000
+    bad = subprocess.run([sys.executable, "-m", "sim", "plot", str(tmp_path / "none.mcap")],
+                         cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "no recording" in bad.stderr
