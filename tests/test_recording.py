@@ -397,3 +397,30 @@ def test_sim_plot_draws_a_rotated_slave_and_a_master_recording(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "sim", "plot", str(tmp_path / "none.mcap")],
                          cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "no recording" in bad.stderr
+
+
+def test_the_foxglove_layout_refers_to_recorded_channels_and_fields():
+    layout = json.loads((ROOT / "deploy" / "foxglove" / "impact-layout.json").read_text())
+    known = {}
+    for side, topics in (("slave", recording.slave_topics(2, 2)),
+                         ("master", recording.master_topics(2)),
+                         ("slave", (recording.RECORDING_TOPIC,))):
+        for t in topics:
+            known[f"/{side}/{t.name}"] = {f.name: f.size for f in (*recording.HEADER, *t.fields)}
+    paths = []
+    for panel_id, config in layout["configById"].items():
+        if panel_id.startswith("Plot!"):
+            paths += [p["value"] for p in config["paths"]]
+        else:
+            assert config["topicPath"] in known, panel_id
+    assert len(paths) >= 15
+    for path in paths:
+        topic, _, rest = path.partition(".")
+        name = re.match(r"\w+", rest).group(0)
+        assert topic in known and name in known[topic], path
+        index = re.match(r"\w+\[(\d+)\]", rest)
+        assert (index is not None) == bool(known[topic][name]), path  # arrays indexed
+        assert index is None or int(index.group(1)) < 2, path
+    # every panel in the configs is placed in the layout tree, and only those
+    placed = re.findall(r'"(\w+![\w-]+)"', json.dumps(layout["layout"]))
+    assert sorted(placed) == sorted(layout["configById"])
