@@ -38,6 +38,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import orjson
 
 logger = logging.getLogger(__name__)
 
@@ -230,13 +231,12 @@ def recording_files(path: str | Path) -> list[Path]:
 
 
 # -- encoding --------------------------------------------------------------------------------------
+JSON_OPTIONS = orjson.OPT_SERIALIZE_NUMPY  # NaN and infinities are written as null
+
+
 def _json_bytes(message: dict) -> bytes:
-    """JSON with NaN and infinities as null (JSON has no such numbers)."""
-    text = json.dumps(message, allow_nan=True, separators=(",", ":"))
-    if "N" in text or "I" in text:  # only the non-finite floats spell these in a numeric message
-        text = text.replace("-Infinity", "null").replace("Infinity", "null").replace(
-            "NaN", "null")
-    return text.encode()
+    """A message as JSON (orjson: numpy arrays and scalars as numbers, non-finite as null)."""
+    return orjson.dumps(message, option=JSON_OPTIONS)
 
 
 def _finite_or_none(value):
@@ -254,20 +254,23 @@ def _finite_or_none(value):
     return value
 
 
-def _converter(f: Field):
-    """value -> a JSON-ready value for field ``f``."""
-    if f.size:
-        def array(value, size=f.size, kind=f.kind):
-            a = np.broadcast_to(np.asarray(value, dtype=float), (size,))
-            if kind == "number":
-                return a.tolist()
-            return [int(v) if kind == "integer" else bool(v) for v in a]
-        return array
-    if f.kind == "integer":
-        return int
-    if f.kind == "boolean":
-        return bool
-    return float
+def _fill(message: dict, values: dict, fields: list[tuple[str, int]]) -> None:
+    """Put each field of ``values`` into ``message``: numpy arrays as they are (serialized by
+    orjson), a scalar given for an array field as that many copies (NaN: unknown)."""
+    for name, size in fields:
+        value = values[name]
+        if size:
+            if type(value) is np.ndarray:
+                if value.shape != (size,):
+                    raise ValueError(f"{name}: shape {value.shape}, expected ({size},)")
+                if not value.flags.c_contiguous:
+                    value = np.ascontiguousarray(value)
+            elif isinstance(value, (list, tuple)):
+                if len(value) != size:
+                    raise ValueError(f"{name}: {len(value)} values, expected {size}")
+            else:
+                value = [float(value)] * size
+        message[name] = value
 
 
 def _schema(side: str, topic: Topic) -> dict:
@@ -348,8 +351,7 @@ class Recording:
         self._metadata = dict(metadata or {})  # as given, for the .npz
         self.metadata = {k: str(v) for k, v in self._metadata.items()}  # MCAP: strings
         self._cycle_topics = [t for t in topics if t.per_cycle]
-        self._encoders = [(t, [(f.name, _converter(f)) for f in t.fields])
-                          for t in self._cycle_topics]
+        self._encoders = [(t, [(f.name, f.size) for f in t.fields]) for t in self._cycle_topics]
         self._queue: collections.deque = collections.deque()
         self._status: collections.deque = collections.deque(maxlen=64)
         self.queued = self.written = self.dropped = self.high_water = 0
@@ -362,6 +364,7 @@ class Recording:
         self._mcap_context = self._live_context = None
         self._writer = self._server = None
         self._channels: dict[str, tuple] = {}  # topic -> (mcap channel, live channel)
+        self._base_channels: dict[str, tuple] = {}
         self._npz: Recorder | None = None
         self._last_report_ns = None
         path = options.path
@@ -448,6 +451,9 @@ class Recording:
             self._channels[t.name] = tuple(
                 None if ctx is None else foxglove.Channel(name, schema=schema, context=ctx)
                 for ctx in (self._mcap_context, self._live_context))
+        # the SDK's channel objects without their Python wrapper (bytes in: one call less)
+        self._base_channels = {name: tuple(None if c is None else c.base for c in pair)
+                               for name, pair in self._channels.items()}
         if mcap:
             self._rotate(None)
         if o.live_port is not None:
@@ -539,16 +545,15 @@ class Recording:
                     self._rotate(t_ns)
                 live = self._live_context is not None and cycle % self._live_every == 0
                 log_time = t_ns + offset
-                for topic, encoders in self._encoders:
+                for topic, fields in self._encoders:
                     message = {"t_ns": t_ns, "cycle": cycle, "seq": seq}
-                    for name, convert in encoders:
-                        message[name] = convert(values[name])
-                    data = _json_bytes(message)
-                    mcap_channel, live_channel = self._channels[topic.name]
+                    _fill(message, values, fields)
+                    data = orjson.dumps(message, option=JSON_OPTIONS)
+                    mcap_channel, live_channel = self._base_channels[topic.name]
                     if mcap_channel is not None:
-                        mcap_channel.log(data, log_time=log_time)
+                        mcap_channel.log(data, log_time)
                     if live:
-                        live_channel.log(data, log_time=log_time)
+                        live_channel.log(data, log_time)
             self.written += 1
         while status:
             t_ns, st = status.popleft()
