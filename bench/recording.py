@@ -16,7 +16,9 @@ Per mode, per run (the modes interleaved, ``--runs`` times):
   and missed deadlines (counted, not inferred), against the record-off floor of the same run
   as a ratio;
 - cycles dropped by the recorder (must be 0), and the machine's foreign CPU load during the
-  run (``/proc/stat`` less this process and the viewer).
+  run (``/proc/stat`` less this process and the viewer);
+- and, apart, the writer thread's work per cycle (encode and log every topic of one node's
+  cycle): a lockstep run's cycles queued, then drained at once and timed (per node, us).
 
     python bench/recording.py [--runs 3] [--seconds 4] [--json FILE]
 """
@@ -174,6 +176,32 @@ def run_once(mode: str, seconds: float, tmp: Path) -> dict:
     }
 
 
+def writer_cost(mode: str, cycles: int, tmp: Path) -> dict:
+    """The writer thread's time per cycle, per node: ``cycles`` queued, drained at once."""
+    world = ExperimentConfig()
+    node = NodeConfig(law="position-position", mbfc=True)
+    pair = Lockstep(node, SimSlaveHal(node, environment="aluminum", seed=1, world=world),
+                    SimMasterHal(node, world=world), NetworkConfig(delay_ms=0.5), 2)
+    recs = {}
+    for side, n in (("slave", pair.slave), ("master", pair.master)):
+        suffix = "npz" if mode == "npz" else "mcap"
+        options = RecordingOptions(path=str(tmp / f"w-{side}.{suffix}"),
+                                   live_port=_free_port() if mode == "mcap+live" else None,
+                                   queue_cycles=cycles + 10, flush_interval_s=3600.0)
+        recs[side] = n.recorder = Recording(side, n.record_topics, options, 1e-3)
+    pair.start()
+    for _ in range(cycles):
+        pair.step()
+    pair.close()
+    out = {"mode": mode}
+    for side, rec in recs.items():
+        t = time.perf_counter_ns()
+        rec._drain()
+        out[f"{side}_us_per_cycle"] = (time.perf_counter_ns() - t) / 1e3 / cycles
+        rec.close()
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--runs", type=int, default=3)
@@ -195,6 +223,27 @@ def main(argv: list[str] | None = None) -> int:
                       f"process CPU {r['process_cpu_us_per_tick']:.0f} us/tick, "
                       f"dropped {r['dropped']}, live msgs {r['live_received']}, "
                       f"foreign load {r['foreign_load_cpus']:.2f} CPUs", flush=True)
+        writer = []
+        for run in range(args.runs):
+            for mode in MODES[1:]:
+                busy0, total0 = _cpu()
+                own0 = _proc_cpu(os.getpid())
+                w = writer_cost(mode, 3000, Path(tmp))
+                busy1, total1 = _cpu()
+                w["foreign_load_cpus"] = max(0.0, (busy1 - busy0) - (_proc_cpu(os.getpid())
+                                                                    - own0)) / max(
+                    1, total1 - total0) * (os.cpu_count() or 1)
+                w["run"] = run
+                writer.append(w)
+    print("\nwriter thread per node and cycle (us), median [min..max] over runs:")
+    for mode in MODES[1:]:
+        rows = [w for w in writer if w["mode"] == mode]
+        cells = []
+        for key in ("slave_us_per_cycle", "master_us_per_cycle", "foreign_load_cpus"):
+            v = [w[key] for w in rows]
+            cells.append(f"{key.removesuffix('_us_per_cycle')} {statistics.median(v):.1f} "
+                         f"[{min(v):.1f}..{max(v):.1f}]")
+        print(f"  {mode:<9} " + ", ".join(cells))
     print("\nper mode, median over runs [min..max]; ratio to record-off in the same run:")
     for mode in MODES:
         rows = [r for r in results if r["mode"] == mode]
@@ -214,7 +263,7 @@ def main(argv: list[str] | None = None) -> int:
               f"p50 {span('add_p50_us')} p99 {span('add_p99_us')} us; dropped "
               f"{sum(r['dropped'] for r in rows)}; foreign load {span('foreign_load_cpus')} CPUs")
     if args.json:
-        Path(args.json).write_text(json.dumps(results, indent=1))
+        Path(args.json).write_text(json.dumps({"paced": results, "writer": writer}, indent=1))
     return 0
 
 

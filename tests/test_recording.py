@@ -424,3 +424,27 @@ def test_the_foxglove_layout_refers_to_recorded_channels_and_fields():
     # every panel in the configs is placed in the layout tree, and only those
     placed = re.findall(r'"(\w+![\w-]+)"', json.dumps(layout["layout"]))
     assert sorted(placed) == sorted(layout["configById"])
+
+
+def test_the_file_of_a_killed_slave_is_read_up_to_the_cut(tmp_path, caplog):
+    """SIGKILL leaves an MCAP without its summary: :func:`load` reads the chunks on disk."""
+    import time
+
+    path = tmp_path / "slave.mcap"
+    proc = subprocess.Popen([sys.executable, "-m", "slave", "--hal", "sim", "--listen",
+                             f"tcp/127.0.0.1:{free_port()}", "--record", str(path)], cwd=ROOT,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not (path.exists()
+                                                   and path.stat().st_size > 100_000):
+            time.sleep(0.1)
+    finally:
+        proc.kill()
+        proc.wait()
+    with caplog.at_level(logging.WARNING, logger="common.recording"):
+        data = load(path)
+    assert "cut short" in caplog.text
+    assert data["seq"].size > 100
+    np.testing.assert_array_equal(data["seq"], np.arange(data["seq"].size))
+    assert str(data["meta_side"]) == "slave" and str(data["meta_robot"]) == "paper_2dof"
