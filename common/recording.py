@@ -373,7 +373,12 @@ class Recording:
             for t in self._cycle_topics:
                 shapes.update({f.name: (f.size,) if f.size else () for f in t.fields})
             self._npz = Recorder(max(1000, round(60.0 / period_s)), shapes)
-        self._open_sdk()
+        try:
+            self._open_sdk()
+        except BaseException:  # e.g. the live port is taken: leave no half-open file
+            if self._writer is not None:
+                self._writer.close()
+            raise
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name=f"{side}-recording",
                                         daemon=True)

@@ -448,3 +448,17 @@ def test_the_file_of_a_killed_slave_is_read_up_to_the_cut(tmp_path, caplog):
     assert data["seq"].size > 100
     np.testing.assert_array_equal(data["seq"], np.arange(data["seq"].size))
     assert str(data["meta_side"]) == "slave" and str(data["meta_robot"]) == "paper_2dof"
+
+
+def test_a_taken_live_port_is_refused_before_the_loop_starts(tmp_path):
+    with socket.socket() as held:
+        held.bind(("127.0.0.1", 0))
+        held.listen()
+        port = held.getsockname()[1]
+        result = subprocess.run([sys.executable, "-m", "slave", "--hal", "sim", "--listen",
+                                 f"tcp/127.0.0.1:{free_port()}", "--live", str(port),
+                                 "--record", str(tmp_path / "s.mcap"), "--duration", "30"],
+                                cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 2
+    assert "error: recording:" in result.stderr and "in use" in result.stderr
+    assert "slave up" not in result.stderr  # no cycle ran: no torque was ever commanded
