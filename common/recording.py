@@ -340,6 +340,7 @@ class Recording:
     """
 
     CHUNK_BYTES = 262_144  # MCAP chunk (uncompressed): on disk within ~0.3 s at 1 kHz
+    STATUS_QUEUE = 1000  # status messages waiting at most (50 s at 20 Hz)
 
     def __init__(self, side: str, topics: tuple[Topic, ...], options: RecordingOptions,
                  period_s: float, metadata: dict[str, str] | None = None):
@@ -353,7 +354,8 @@ class Recording:
         self._cycle_topics = [t for t in topics if t.per_cycle]
         self._encoders = [(t, [(f.name, f.size) for f in t.fields]) for t in self._cycle_topics]
         self._queue: collections.deque = collections.deque()
-        self._status: collections.deque = collections.deque(maxlen=64)
+        self._status: collections.deque = collections.deque()
+        self.status_dropped = 0
         self.queued = self.written = self.dropped = self.high_water = 0
         self._reported_dropped = 0
         self._live_every = max(1, round(1.0 / (options.live_rate_hz * period_s)))
@@ -361,6 +363,7 @@ class Recording:
         self.files: list[Path] = []
         self.error = ""
         self._failed = False
+        self._in_flight = False  # a cycle taken from the queue and not yet written
         self._mcap_context = self._live_context = None
         self._writer = self._server = None
         self._channels: dict[str, tuple] = {}  # topic -> (mcap channel, live channel)
@@ -401,14 +404,18 @@ class Recording:
         self.queued += 1
 
     def add_status(self, t_ns: int, status: dict) -> None:
-        """The node's status dictionary, as published (a fresh dict each time)."""
+        """The node's status dictionary, as published (a fresh dict each time); counted, not
+        queued, when the writer is that far behind."""
+        if self._failed or len(self._status) >= self.STATUS_QUEUE:
+            self.status_dropped += 1
+            return
         self._status.append((t_ns, status))
 
     def counters(self) -> dict:
         """For the node's status: what was handed over, written and dropped."""
         return {"queued": self.queued, "written": self.written, "dropped": self.dropped,
-                "queue_high_water": self.high_water, "files": len(self.files),
-                "live_port": self.live_port, "error": self.error}
+                "status_dropped": self.status_dropped, "queue_high_water": self.high_water,
+                "files": len(self.files), "live_port": self.live_port, "error": self.error}
 
     @property
     def live_port(self) -> int | None:
@@ -419,12 +426,16 @@ class Recording:
         (``meta`` goes into the MCAP's closing metadata record and the ``.npz``)."""
         self._stop.set()
         self._thread.join()
-        self._drain()  # whatever came after the thread's last pass
+        if not self._failed:
+            try:
+                self._drain()  # whatever came after the thread's last pass
+            except Exception as exc:  # noqa: BLE001 - finish the files all the same
+                self._fail(exc)
         if self.dropped:
             logger.warning("recording: %d cycles dropped in all (the writer fell behind)",
                            self.dropped)
         final = {**meta, "cycles_queued": self.queued, "cycles_written": self.written,
-                 "cycles_dropped": self.dropped}
+                 "cycles_dropped": self.dropped, "status_dropped": self.status_dropped}
         self._report(force=True)
         if self._writer is not None:
             self._writer.write_metadata(METADATA_NAME, {
@@ -527,12 +538,18 @@ class Recording:
                 self._drain()
                 self._report()
             except Exception as exc:  # noqa: BLE001 - the recorder must never stop the node
-                self.error = f"{type(exc).__name__}: {exc}"
-                logger.exception("recording failed; cycles from now on are dropped (counted)")
-                self._failed = True
-                self.dropped += len(self._queue)
-                self._queue.clear()
+                self._fail(exc)
                 return
+
+    def _fail(self, exc: Exception) -> None:
+        """The writer cannot go on: every cycle from now on is dropped and counted."""
+        self.error = f"{type(exc).__name__}: {exc}"
+        logger.error("recording failed (%s); cycles from now on are dropped (counted)",
+                     self.error, exc_info=exc)
+        self._failed = True
+        self.dropped += len(self._queue) + self._in_flight  # the cycle it failed on too
+        self._in_flight = False
+        self._queue.clear()
 
     def _drain(self) -> None:
         queue, status = self._queue, self._status
@@ -542,6 +559,7 @@ class Recording:
                                                  or self.options.rotate_s)
         while queue:
             values = queue.popleft()
+            self._in_flight = True
             t_ns, cycle, seq = int(values["t_ns"]), int(values["cycle"]), values["seq"]
             if self._npz is not None:
                 self._npz.add(**values)
@@ -560,6 +578,7 @@ class Recording:
                     if live:
                         live_channel.log(data, log_time)
             self.written += 1
+            self._in_flight = False
         while status:
             t_ns, st = status.popleft()
             if self._channels:

@@ -462,3 +462,28 @@ def test_a_taken_live_port_is_refused_before_the_loop_starts(tmp_path):
     assert result.returncode == 2
     assert "error: recording:" in result.stderr and "in use" in result.stderr
     assert "slave up" not in result.stderr  # no cycle ran: no torque was ever commanded
+
+
+def test_a_writer_that_fails_drops_and_counts_every_cycle_from_then_and_finishes_the_file(
+        tmp_path, caplog):
+    topics = recording.master_topics(1)
+    path = tmp_path / "m.mcap"
+    rec = Recording("master", topics, RecordingOptions(path=str(path),
+                                                       flush_interval_s=3600.0), 1e-3)
+    good = dict(x=np.zeros(1), xdot=np.zeros(1), x_s=np.zeros(1), F_cm=np.zeros(1),
+                F_h_true=np.zeros(1), F_e=np.zeros(1), coupling_J=0.0, coupling_port_J=0.0,
+                coupling_passed_J=0.0, peer_passed_J=0.0, mode=0, deadman=False,
+                coupling_pc_active=False, peer_seq=-1, lateness_ns=0, compute_ns=0,
+                rtt_ns=-1, oneway_ns=-1)
+    for k in range(10):
+        rec.add(t_ns=k * PERIOD_NS, cycle=k, **good)
+    rec.add(t_ns=10 * PERIOD_NS, cycle=10, **{**good, "x": np.zeros(3)})  # not the schema's
+    for k in range(11, 20):
+        rec.add(t_ns=k * PERIOD_NS, cycle=k, **good)
+    with caplog.at_level(logging.ERROR, logger="common.recording"):
+        rec.close()  # does not raise: the node's shutdown goes on
+    assert "recording failed" in caplog.text and "shape (3,)" in rec.counters()["error"]
+    assert rec.written == 10 and rec.dropped == 10  # the bad cycle and every one after it
+    _, messages, metadata = read_mcap(path)
+    assert [m["seq"] for _, m in messages["/master/state"]] == list(range(10))
+    assert metadata["twoport"]["cycles_dropped"] == "10"
