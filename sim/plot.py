@@ -4,8 +4,8 @@ Reads one or two recordings (``--record`` of ``python -m slave`` / ``python -m m
 rotated MCAP or ``.npz``, through :func:`common.recording.load`) and draws, against time:
 
 1. forces along ``-x``: the slave's measured ``F_e``, the true contact force where a simulator
-   knows it, the force on the operator's hand ``-F_cm``, and the operator's true force
-   ``F_h`` where known;
+   knows it, the force on the operator's hand ``-F_cm``, the operator's true force ``F_h``
+   where known, and the target force if given (``--target-force``);
 2. positions along ``x`` from the first sample: the slave's tool and the master's handle
    (from the slave's recording, the master's position as the slave received it);
 3. energy through each port: the slave 2-port (eq. 5), the environment, and each side's port
@@ -65,8 +65,10 @@ def _shade(ax, t: np.ndarray, code: np.ndarray) -> None:
             ax.axvspan(t[a], t[b - 1], color=name_color[1], alpha=0.25, lw=0)
 
 
-def plot_recordings(paths: list[Path], out: Path, title: str | None = None) -> Path:
+def plot_recordings(paths: list[Path], out: Path, title: str | None = None,
+                    target_force: float | None = None) -> Path:
     """Draw the figure of the module docstring into ``out`` (a ``.png`` path); returns it.
+    ``target_force`` (N, along ``-x``), if given, is drawn as a reference line.
 
     Raises:
         FileNotFoundError: a recording is missing.
@@ -98,6 +100,8 @@ def plot_recordings(paths: list[Path], out: Path, title: str | None = None) -> P
         ax_f.plot(tm, m["F_cm"][:, 0], lw=0.8, label="$-F_{cm}$ (on the hand)")
         if np.isfinite(m["F_h_true"][:, 0]).any():
             ax_f.plot(tm, -m["F_h_true"][:, 0], lw=0.8, ls="--", label="$F_h$ (true)")
+    if target_force is not None:
+        ax_f.axhline(target_force, color="k", ls=":", lw=0.8, label="target")
     ax_f.set_ylabel("force along $-x$ (N)")
 
     if s is not None:
@@ -112,11 +116,11 @@ def plot_recordings(paths: list[Path], out: Path, title: str | None = None) -> P
     if s is not None:
         ax_e.plot(ts, s["slave_port_J"], lw=0.8, label="slave 2-port (eq. 5)")
         ax_e.plot(ts, s["environment_J"], lw=0.8, label="environment")
-        ax_e.plot(ts, s["coupling_port_J"], lw=0.8, label="coupling, slave port")
-        ax_e.plot(ts, s["coupling_J"], lw=0.8, ls=":", label="tank, slave side")
+        ax_e.plot(ts, s["coupling_port_J"], lw=0.8, color="C2", label="coupling, slave port")
+        ax_e.plot(ts, s["coupling_J"], lw=0.8, ls=":", color="C2", label="tank, slave side")
     if m is not None:
-        ax_e.plot(tm, m["coupling_port_J"], lw=0.8, label="coupling, master port")
-        ax_e.plot(tm, m["coupling_J"], lw=0.8, ls=":", label="tank, master side")
+        ax_e.plot(tm, m["coupling_port_J"], lw=0.8, color="C4", label="coupling, master port")
+        ax_e.plot(tm, m["coupling_J"], lw=0.8, ls=":", color="C4", label="tank, master side")
     ax_e.set_ylabel("energy in (J)")
     ax_e.set_xlabel("time (s)")
 
@@ -142,6 +146,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         ".npz)")
     parser.add_argument("--out", type=Path, default=Path("out/plot"),
                         help="output directory (default: %(default)s)")
+    parser.add_argument("--target-force", type=float, metavar="N",
+                        help="draw the operator's target force (N along -x; the simulated "
+                        "operator's is [sim.operator] target_force, 4 N by default)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -150,7 +157,8 @@ def run(args: argparse.Namespace) -> int:
         return 2
     try:
         name = "_".join(p.with_suffix("").name for p in args.recordings) + ".png"
-        path = plot_recordings(args.recordings, args.out / name)
+        path = plot_recordings(args.recordings, args.out / name,
+                               target_force=args.target_force)
     except (FileNotFoundError, ValueError, KeyError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

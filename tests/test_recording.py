@@ -389,7 +389,8 @@ def test_sim_plot_draws_a_rotated_slave_and_a_master_recording(tmp_path):
                  RecordingOptions(path=str(tmp_path / "master.npz")))
     out = tmp_path / "plots"
     result = subprocess.run([sys.executable, "-m", "sim", "plot", str(tmp_path / "slave.mcap"),
-                             str(tmp_path / "master.npz"), "--out", str(out)], cwd=ROOT,
+                             str(tmp_path / "master.npz"), "--out", str(out),
+                             "--target-force", "4"], cwd=ROOT,
                             capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr
     png = out / "slave_master.png"
