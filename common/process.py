@@ -25,7 +25,8 @@ import msgpack
 
 from common import cli
 from common import hal as hal_registry
-from common.config import ConfigError, load_node_config
+from common.config import ConfigError
+from common.robots import add_robot_arguments, load_node_setup, robot_key
 from common.rtloop import RateLoop, configure_realtime
 from common.transport import ConfigError as TransportConfigError  # noqa: I001
 from common.transport import Link, Side, TransportError, ZenohSettings, add_zenoh_arguments
@@ -103,7 +104,7 @@ def build_parser(side: str) -> argparse.ArgumentParser:
     parser.add_argument("--hal", required=True, choices=hal_registry.backend_names(side),
                         help="hardware backend")
     parser.add_argument("--config", metavar="FILE", help="node config (TOML); [sim] for --hal sim")
-    parser.add_argument("--robot", help="robot name (model and key namespace teleop/<robot>/)")
+    add_robot_arguments(parser)
     parser.add_argument("--duration", type=cli.positive, metavar="S", help="stop after S seconds")
     parser.add_argument("--record", metavar="FILE", help="save per-cycle data (.npz) at exit")
     parser.add_argument("--realtime-priority", type=int, metavar="N",
@@ -194,12 +195,8 @@ def run(side: str, node_class, argv: list[str] | None = None,
 
 def _run(side, node_class, parser, args, phase) -> int:
     try:
-        config, sim_scenario = load_node_config(args.config)
-        if args.robot:
-            import dataclasses
-
-            config = dataclasses.replace(config, robot=args.robot)
-            config.validate()
+        config, sim_scenario, _profile = load_node_setup(args.config, args.robot,
+                                                         args.robot_profile)
         settings = ZenohSettings.from_args(args, Side(side))
     except (ConfigError, TransportConfigError) as exc:
         parser.error(str(exc))
@@ -215,7 +212,7 @@ def _run(side, node_class, parser, args, phase) -> int:
     link = node = None
     try:
         try:
-            link = Link(Side(side), config.robot, settings)
+            link = Link(Side(side), robot_key(config.robot), settings)
         except (TransportError, TransportConfigError) as exc:
             print(f"error: {exc}", file=sys.stderr)
             return 2

@@ -28,6 +28,7 @@ from pathlib import Path  # noqa: E402
 
 from common import cli  # noqa: E402
 from common.process import Interrupted, raise_on_stop_signals  # noqa: E402
+from common.robots import add_robot_arguments  # noqa: E402
 from sim.config import ConfigError, load_config  # noqa: E402
 
 JOB_EXIT = """exit status:
@@ -47,8 +48,9 @@ def _experiments(args: argparse.Namespace) -> int:
     from sim import experiments
 
     try:
-        config = load_config(args.config)
+        config = load_config(args.config, base=_robot_world(args))
         experiments.check_experiment_gains(config)
+        _check_robot_fits(config)
     except (ConfigError, ModelError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -97,13 +99,62 @@ def _experiments(args: argparse.Namespace) -> int:
     return 0
 
 
-def _check_node_gains(config_path: str | None) -> None:
-    """MBFC's gain check for the node config the demo's slave will run (ConfigError)."""
-    from common import model as robot_model
-    from common.config import load_node_config
-    from common.mbfc import check_gains
+def _robot_world(args: argparse.Namespace):
+    """The experiments' default world with the robot of ``--robot`` (or of the config file's
+    ``[slave] robot``, or the default robot) and its profile (:mod:`common.robots`).
 
-    node, _ = load_node_config(config_path)
+    Raises:
+        ConfigError: no profile, a profile that does not fit the URDF, an unknown robot.
+    """
+    from common.config import read_toml
+    from common.model import ModelError
+    from common.robots import load_profile, profile_path
+    from sim.config import ExperimentConfig, with_profile
+
+    robot, from_file = args.robot, False
+    if robot is None and args.config is not None:
+        slave = read_toml(args.config).get("slave", {})
+        robot = slave.get("robot") if isinstance(slave, dict) else None
+        from_file = robot is not None
+    robot = robot or ExperimentConfig().slave.robot
+    try:
+        if from_file and args.robot_profile is None and not profile_path(robot).is_file():
+            # an experiment config that names its robot describes it in its own [slave] table
+            return ExperimentConfig()
+        profile = load_profile(robot, args.robot_profile)
+    except ModelError as exc:
+        raise ConfigError(str(exc)) from None
+    return with_profile(ExperimentConfig(), profile)
+
+
+def _check_robot_fits(config) -> None:
+    """The slave's per-joint keys of an experiment config against its URDF (ConfigError)."""
+    from common import model as robot_model
+
+    n = robot_model.load(config.slave.robot).nv
+    slave = config.slave
+    fix = "set it in the config's [slave] table, or give the robot a profile (docs/robots.md)"
+    for key, values, single in (("q0", slave.q0, False), ("torque_limit", slave.torque_limit,
+                                                           True),
+                                ("friction.coulomb", slave.friction.coulomb, True),
+                                ("friction.stiction", slave.friction.stiction, True),
+                                ("friction.viscous", slave.friction.viscous, True)):
+        if key == "torque_limit" and not values:
+            continue
+        if len(values) != n and not (single and len(values) == 1):
+            raise ConfigError(f"slave.{key}: needs {n} entries for robot {slave.robot} "
+                              f"({n} joints), got {len(values)}: {fix}")
+
+
+def _check_node_gains(config_path: str | None, robot: str | None = None,
+                      profile: str | None = None) -> None:
+    """The robot's profile and MBFC's gain check for the node config the demo's slave will run
+    (ConfigError)."""
+    from common import model as robot_model
+    from common.mbfc import check_gains
+    from common.robots import load_node_setup
+
+    node, _, _ = load_node_setup(config_path, robot, profile)
     if node.mbfc:
         c = node.control
         check_gains(robot_model.load(node.robot), c.kv, c.period, robot=node.robot,
@@ -117,7 +168,7 @@ def _demo(args: argparse.Namespace) -> int:
         print("error: --duration must be in [0.5, 600] s", file=sys.stderr)
         return 2
     try:  # the slave would refuse them at start: say so before starting anything
-        _check_node_gains(args.config)
+        _check_node_gains(args.config, args.robot, args.robot_profile)
     except ConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -164,7 +215,8 @@ def _demo(args: argparse.Namespace) -> int:
                                 extra_slave=rt + ["1"] if args.realtime else None,
                                 extra_master=rt + ["0"] if args.realtime else None,
                                 slave_hal=args.slave_hal, hardware=args.hardware,
-                                config=args.config)
+                                config=args.config, robot=args.robot,
+                                robot_profile=args.robot_profile)
     except RuntimeError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
@@ -186,8 +238,8 @@ def _can_devices(args: argparse.Namespace) -> int:
 
     from common import model as robot_model
     from common.can.hardware import HardwareConfigError, load_hardware
-    from common.config import load_node_config
     from common.hal import HalError
+    from common.robots import load_node_setup
     from sim.can_devices.host import DEFAULT_DEADMAN, CanDeviceHost, parse_deadman_schedule
     from sim.hal import scenario_from
     from sim.plant import SlavePlant
@@ -207,7 +259,7 @@ def _can_devices(args: argparse.Namespace) -> int:
         return 2
     try:
         hw = load_hardware(args.hardware)
-        node, sim_overrides = load_node_config(args.config)
+        node, sim_overrides, _ = load_node_setup(args.config, args.robot, args.robot_profile)
         scenario = scenario_from(node, sim_overrides)
         if args.environment not in scenario.environment_presets:
             raise ConfigError(f"unknown environment {args.environment!r}")
@@ -265,7 +317,9 @@ def main(argv: list[str] | None = None) -> int:
                          formatter_class=raw)
     exp.add_argument("--out", default="out/experiments",
                      help="output directory (default: %(default)s)")
-    exp.add_argument("--config", help="TOML file overriding any parameter (see README)")
+    exp.add_argument("--config", help="TOML file overriding any parameter "
+                     "(docs/configuration.md)")
+    add_robot_arguments(exp)
     exp.add_argument("--seed", type=int, help="override the config's seed")
     exp.add_argument("--jobs", type=int, default=2, help="worker processes (default: %(default)s)")
     exp.add_argument("--hal", choices=["sim", "can"], default="sim",
@@ -303,6 +357,7 @@ def main(argv: list[str] | None = None) -> int:
     demo.add_argument("--hardware", metavar="FILE",
                       help="hardware file for --slave-hal can (default: "
                       "sim/hardware/paper_2dof_udp.toml)")
+    add_robot_arguments(demo)
     demo.add_argument("--config", metavar="FILE",
                       help="node config (TOML) for every process, e.g. [control] period")
     demo.set_defaults(func=_demo)
@@ -311,6 +366,7 @@ def main(argv: list[str] | None = None) -> int:
                          epilog=SERVICE_EXIT, formatter_class=raw)
     dev.add_argument("--hardware", required=True, help="hardware description (TOML)")
     dev.add_argument("--config", help="node config (TOML) with the [sim] scenario")
+    add_robot_arguments(dev)
     dev.add_argument("--environment", default="aluminum", help="environment preset")
     dev.add_argument("--duration", type=float, help="stop after S seconds (> 0)")
     dev.add_argument("--hand-force", type=float, nargs=3, metavar=("FX", "FY", "FZ"),

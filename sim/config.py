@@ -30,6 +30,7 @@ modified copies).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -58,6 +59,7 @@ __all__ = [
     "ENVIRONMENT_PRESETS",
     "load_config",
     "apply_overrides",
+    "with_profile",
 ]
 
 
@@ -329,3 +331,16 @@ def load_config(path: str | Path | None = None, base: ExperimentConfig | None = 
     else:
         config.validate()
     return config
+
+
+def with_profile(config: ExperimentConfig, profile) -> ExperimentConfig:
+    """``config`` with the robot of ``profile`` (a :class:`common.robots.RobotProfile`): its
+    URDF, start pose, task axes, limits, friction and gains (a ``--config`` file goes on top:
+    ``load_config(path, base=with_profile(...))``)."""
+    f = profile.friction
+    slave = dataclasses.replace(
+        config.slave, robot=profile.robot, q0=profile.q0, task_axes=profile.task_axes,
+        torque_limit=profile.torque_limit,
+        friction=dataclasses.replace(config.slave.friction, coulomb=f.coulomb,
+                                     stiction=f.stiction, viscous=f.viscous))
+    return dataclasses.replace(config, slave=slave, control=profile.control)

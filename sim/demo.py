@@ -250,7 +250,8 @@ def format_summary(summary: dict) -> str:
 def run_demo(duration: float = 5.0, out: Path | None = None, port: int | None = None,
              extra_slave: list[str] | None = None, extra_master: list[str] | None = None,
              slave_hal: str = "sim", hardware: str | Path | None = None,
-             config: str | Path | None = None) -> dict:
+             config: str | Path | None = None, robot: str | None = None,
+             robot_profile: str | Path | None = None) -> dict:
     """Run the two processes (and, with ``slave_hal="can"``, ``python -m sim can-devices`` on
     the buses of ``hardware``) and return :func:`analyze`'s summary. ``config`` is a node
     config for every process. A ``udp_multicast`` hardware file needs a private network
@@ -260,6 +261,10 @@ def run_demo(duration: float = 5.0, out: Path | None = None, port: int | None = 
     port = port or free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     config_args = ["--config", str(config)] if config else []
+    if robot:  # a path as given; the children run in this working directory
+        config_args += ["--robot", str(robot)]
+    if robot_profile:
+        config_args += ["--robot-profile", str(robot_profile)]
     hardware = str(hardware or DEFAULT_CAN_HARDWARE)
     with tempfile.TemporaryDirectory(prefix="twoport-demo-") as tmp:
         tmp = Path(tmp)
