@@ -1,16 +1,93 @@
-"""Argument types shared by the command lines (``argparse`` ``type=`` callables).
+"""What the command lines share: argument types, and a rate limit on repeated log lines.
 
-Each takes the argument's text and returns its value, or raises ``argparse.ArgumentTypeError``
-with a message that quotes the text and says what is accepted; ``argparse`` then prints it with
-the option's name and exits 2, without a traceback.
+The argument types are ``argparse`` ``type=`` callables. Each takes the argument's text and
+returns its value, or raises ``argparse.ArgumentTypeError`` with a message that quotes the text
+and says what is accepted; ``argparse`` then prints it with the option's name and exits 2,
+without a traceback.
+
+:class:`RepeatedLineFilter` keeps a flood of one log line (``decoupled: ...`` 20 times a
+second on a loaded machine) from burying the rest: :func:`rate_limit_logging` puts it on the
+root logger's handlers.
 """
 
 from __future__ import annotations
 
 import argparse
+import logging
 import math
+import re
+import threading
 
-__all__ = ["finite_float", "positive", "non_negative", "probability", "float_list"]
+__all__ = ["finite_float", "positive", "non_negative", "probability", "float_list",
+           "RepeatedLineFilter", "rate_limit_logging"]
+
+_NUMBER = re.compile(r"[-+]?\d+(?:\.\d*)?(?:e[-+]?\d+)?")
+
+
+class RepeatedLineFilter(logging.Filter):
+    """At most ``burst`` log lines of one kind per ``window_s``; the rest are counted.
+
+    Lines are of one kind when they come from the same logger at the same level and read the
+    same once their numbers are taken out (``decoupled: no fresh slave message for 21 ms`` and
+    ``... for 35 ms`` are one kind). The first line of a kind after some were suppressed says
+    how many, and :meth:`flush` logs what is still counted (at the end of a run). Times are the
+    records' own (``LogRecord.created``), so the filter is tested without a clock.
+
+    Args:
+        burst: lines of a kind let through per window.
+        window_s: the window (s), which starts with the first line of a kind let through.
+    """
+
+    def __init__(self, burst: int = 10, window_s: float = 10.0):
+        super().__init__()
+        if burst < 1 or not window_s > 0:
+            raise ValueError("burst must be >= 1 and window_s > 0")
+        self.burst, self.window_s = burst, window_s
+        self._lock = threading.Lock()
+        self._kinds: dict[tuple, list] = {}  # kind -> [window start, passed, suppressed, last]
+
+    @staticmethod
+    def _kind(record: logging.LogRecord) -> tuple:
+        return record.name, record.levelno, _NUMBER.sub("#", record.getMessage())
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        kind = self._kind(record)
+        with self._lock:
+            entry = self._kinds.get(kind)
+            if entry is None or record.created - entry[0] >= self.window_s:
+                suppressed = entry[2] if entry is not None else 0
+                self._kinds[kind] = [record.created, 1, 0, None]
+                if suppressed:
+                    record.msg = (f"{record.getMessage()} ({suppressed} more like this in the "
+                                  f"last {self.window_s:g} s not shown)")
+                    record.args = None
+                return True
+            if entry[1] < self.burst:
+                entry[1] += 1
+                return True
+            entry[2] += 1
+            entry[3] = record
+            return False
+
+    def flush(self, logger: logging.Logger | None = None) -> None:
+        """Log, once, each kind with suppressed lines: the last of them and how many."""
+        with self._lock:
+            pending = [(e[2], e[3]) for e in self._kinds.values() if e[2]]
+            for entry in self._kinds.values():
+                entry[2] = 0
+        target = logger or logging.getLogger(__name__)
+        for count, record in pending:
+            target.log(record.levelno, "%s (the last of %d more like it not shown)",
+                       record.getMessage(), count)
+
+
+def rate_limit_logging(burst: int = 10, window_s: float = 10.0) -> RepeatedLineFilter:
+    """Put one :class:`RepeatedLineFilter` on every handler of the root logger (call after
+    ``logging.basicConfig``) and return it."""
+    line_filter = RepeatedLineFilter(burst, window_s)
+    for handler in logging.getLogger().handlers:
+        handler.addFilter(line_filter)
+    return line_filter
 
 
 def finite_float(text: str) -> float:

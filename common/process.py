@@ -20,6 +20,9 @@ import json
 import logging
 import signal
 import sys
+import textwrap
+import threading
+import time
 
 import msgpack
 
@@ -48,6 +51,14 @@ EXIT_STATUS = """exit status:
   2  bad arguments or configuration (refused gains included); no torque was commanded"""
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+#: The first line of each process's ``--help``.
+DESCRIPTIONS = {
+    "slave": "The slave process: the robot under MBFC and its supervisor, coupled at 1 kHz over "
+             "Zenoh to one master that has a live operator (dead-man held).",
+    "master": "The master process: the operator's haptic device (or leader arm) at 1 kHz, "
+              "coupled over Zenoh to the slave; the operator feels the slave's contact force.",
+}
 
 
 class Interrupted(BaseException):
@@ -99,7 +110,10 @@ def worker_ignores_stop_signals() -> None:
 
 
 def build_parser(side: str) -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog=f"python -m {side}", epilog=EXIT_STATUS,
+    parser = argparse.ArgumentParser(prog=f"python -m {side}",
+                                     description=textwrap.fill(DESCRIPTIONS[side], 79,
+                                                               break_on_hyphens=False),
+                                     epilog=EXIT_STATUS,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--hal", required=True, choices=hal_registry.backend_names(side),
                         help="hardware backend")
@@ -157,6 +171,48 @@ def hal_from_args(side: str, parser: argparse.ArgumentParser, args, node, scenar
     return hal_registry.backend_class(side, args.hal).from_args(node, args, scenario)
 
 
+class PeerWaitNotice:
+    """Says "waiting for a slave at ENDPOINT" (or "for a master on ENDPOINT") while a node has
+    no peer: after ``first_s`` without one, then every ``every_s``, from a daemon thread that
+    only reads ``link.peer_alive`` (the control loop is not touched)."""
+
+    def __init__(self, side: Side, link, settings: ZenohSettings, first_s: float = 1.5,
+                 every_s: float = 10.0):
+        self.link, self.first_s, self.every_s = link, first_s, every_s
+        peer = side.peer.value
+        if side is Side.MASTER and settings.connect:
+            self.what = f"waiting for a {peer} at {', '.join(settings.connect)}"
+        elif side is Side.SLAVE and settings.listen:
+            self.what = f"waiting for a {peer} on {', '.join(settings.listen)}"
+        else:
+            self.what = f"waiting for a {peer} ({settings.describe()})"
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="peer-wait", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=1.0)
+
+    def _run(self) -> None:
+        since = time.monotonic()
+        due = since + self.first_s
+        while not self._stop.wait(0.2):
+            now = time.monotonic()
+            if self.link.closed:
+                return
+            if self.link.peer_alive:
+                since, due = None, None
+                continue
+            if since is None:  # the peer went away: say so again after first_s
+                since, due = now, now + self.first_s
+            if now >= due:
+                logger.info("%s (%.0f s so far)", self.what, now - since)
+                due = now + self.every_s
+
+
 def run(side: str, node_class, argv: list[str] | None = None,
         early_signals: list[int] | None = None) -> int:
     """Parse ``argv``, build the HAL and the link, run ``node_class`` at the loop rate.
@@ -170,6 +226,7 @@ def run(side: str, node_class, argv: list[str] | None = None,
     args = parser.parse_args(argv)
     logging.basicConfig(level=args.log_level,
                         format=f"%(asctime)s {side} %(levelname)s %(name)s: %(message)s")
+    args.repeated_lines = cli.rate_limit_logging()
     # A stop signal during start-up unwinds the start-up (Interrupted); once the loop runs it
     # stops the loop within a cycle; after that it is only logged.
     phase = {"now": "starting", "loop": None}
@@ -248,12 +305,18 @@ def _serve(side, config, args, hal, link, node, loop, settings, phase) -> int:
         phase["loop"] = loop
         if phase["now"] == "starting":
             phase["now"] = "running"
-            loop.run(duration_s=args.duration)
+            waiting = PeerWaitNotice(Side(side), link, settings)
+            waiting.start()
+            try:
+                loop.run(duration_s=args.duration)
+            finally:
+                waiting.stop()
     except hal_registry.HalError as exc:
         logger.error("HAL: %s", exc)
         code = 1
     finally:
         phase["now"] = "stopping"
+        args.repeated_lines.flush(logger)
         extra_meta = {"wall_x": getattr(hal, "wall_x", float("nan"))}
         node.shutdown()
         stats = loop.stats()

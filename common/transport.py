@@ -68,6 +68,20 @@ _HOST_PORT = re.compile(r"(?:\[[0-9A-Za-z:.%]+\]|[A-Za-z0-9._-]+):([0-9]{1,5})")
 _ROBOT_NAME = re.compile(r"[A-Za-z0-9_-]+")
 
 
+_RUST_SOURCE = re.compile(r"\s*\bat (?:/|[A-Za-z]:\\)\S*?\.rs:\d+(?::\d+)?\.?")
+_ADDRESS_IN_USE = "Address already in use"
+
+
+def zenoh_message(exc: BaseException) -> str:
+    """A Zenoh error's text for a user: without the Rust source locations Zenoh appends
+    (``... at /root/.cargo/.../unicast.rs:338.``), with a hint for the common causes."""
+    text = _RUST_SOURCE.sub("", str(exc)).strip()
+    text = re.sub(r"\[\s*([^\[\]]*?)\s*\.?\]", r"(\1)", text).rstrip(".")
+    if _ADDRESS_IN_USE in text:
+        text += " -- is another process (a second slave?) already listening there?"
+    return text
+
+
 class EndpointError(ConfigError):
     """An endpoint string is not of the form ``<protocol>/<address>``."""
 
@@ -179,7 +193,8 @@ def _insert(config: zenoh.Config, key: str, value: object) -> None:
     try:
         config.insert_json5(key, json.dumps(value))
     except zenoh.ZError as exc:
-        raise ConfigError(f"invalid Zenoh setting {key}={value!r}: {exc}") from None
+        raise ConfigError(f"invalid Zenoh setting {key}={value!r}: {zenoh_message(exc)}"
+                          ) from None
 
 
 @dataclass(frozen=True)
@@ -261,7 +276,8 @@ class ZenohSettings:
             try:
                 config = zenoh.Config.from_json5(text)
             except zenoh.ZError as exc:
-                raise ConfigError(f"invalid Zenoh config {path}: {exc}") from None
+                raise ConfigError(f"invalid Zenoh config {path}: {zenoh_message(exc)}"
+                                  ) from None
             source = str(path)
         else:
             config = zenoh.Config()
@@ -430,7 +446,8 @@ class Link:
             self._session = zenoh.open(config)
         except zenoh.ZError as exc:
             raise TransportError(
-                f"cannot open Zenoh session ({self.settings.describe()}): {exc}"
+                f"cannot open Zenoh session ({self.settings.describe()}): "
+                f"{zenoh_message(exc)}"
             ) from None
         try:
             self._declare()
@@ -479,7 +496,8 @@ class Link:
                 )
             )
         except zenoh.ZError as exc:
-            raise TransportError(f"cannot declare {self.side.value} entities: {exc}") from None
+            raise TransportError(f"cannot declare {self.side.value} entities: "
+                                 f"{zenoh_message(exc)}") from None
 
     # Zenoh callbacks (Zenoh's threads): store and return.
 

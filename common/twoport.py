@@ -609,7 +609,7 @@ EXIT_STATUS = """exit status:
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m common.twoport",
-        description="Absolute stability of rigid 1-DOF model-based force control "
+        description="Absolute stability of rigid 1-DOF model-based force control\n"
         "(Hart & Niemeyer eqs. 9, 10, 25-28). SI units.",
         epilog=EXIT_STATUS,
         formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -675,7 +675,7 @@ def _rollett_text(verdict: StabilityVerdict) -> str:
     (a rigid MBFC has K = 1 exactly, computed as 1 - 2e-16)."""
     k, at = verdict.rollett_k_min, f"at omega = {verdict.rollett_k_min_omega:.6g} rad/s"
     if abs(k - 1.0) <= RELATIVE_TOLERANCE:
-        return f"1 to rounding ({k - 1.0:+.1e} {at}): K >= 1 met"
+        return "1 to rounding: K >= 1 met"
     if k >= 1.0:
         return f"{k:.9g} ({at}): K >= 1 met"
     return f"{k:.9g} < 1 ({at}): K >= 1 NOT met"

@@ -308,12 +308,25 @@ def _can_devices(args: argparse.Namespace) -> int:
     return 0
 
 
+def _sentence(text: str) -> str:
+    """A subcommand's help as its ``--help`` description: capitalised, a full stop, wrapped."""
+    import textwrap
+
+    return textwrap.fill(text[0].upper() + text[1:] + ".", 79, break_on_hyphens=False)
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m sim", description=__doc__)
+    parser = argparse.ArgumentParser(
+        prog="python -m sim", formatter_class=argparse.RawDescriptionHelpFormatter,
+        description=_sentence("the simulated world of twoport: the paper's experiments in "
+                              "lockstep, the two-process demo, and emulated CAN devices"),
+        epilog=__doc__.split("\n\n", 1)[1])
     sub = parser.add_subparsers(dest="command", required=True)
     raw = argparse.RawDescriptionHelpFormatter
-    exp = sub.add_parser("experiments", help="run the paper's section 5 impact matrix: the "
-                         "shipped master and slave nodes in lockstep", epilog=JOB_EXIT,
+    exp_help = ("run the paper's section 5 impact matrix: the shipped master and slave nodes in "
+                "lockstep, on a simulated clock")
+    exp = sub.add_parser("experiments", help=exp_help, description=_sentence(exp_help),
+                         epilog=JOB_EXIT,
                          formatter_class=raw)
     exp.add_argument("--out", default="out/experiments",
                      help="output directory (default: %(default)s)")
@@ -336,9 +349,10 @@ def main(argv: list[str] | None = None) -> int:
                      help="with --delays: each point also with the coupling's passivity "
                           "controllers off")
     exp.set_defaults(func=_experiments)
-    demo = sub.add_parser("demo", help="master and slave as two processes over Zenoh, in real "
-                          "time: the impact experiment on aluminum (the law and MBFC of "
-                          "--config; by default PP + MBFC)",
+    demo_help = ("master and slave as two processes over Zenoh, in real time: the impact "
+                 "experiment on aluminum (the law and MBFC of --config; by default PP + MBFC)")
+    demo = sub.add_parser("demo", help=demo_help,
+                          description=_sentence(demo_help),
                           epilog=JOB_EXIT.replace("a run failed (e.g. a lockstep run diverged: "
                                                   "non-finite torque or state)",
                                                   "the master or slave process failed"),
@@ -361,8 +375,10 @@ def main(argv: list[str] | None = None) -> int:
     demo.add_argument("--config", metavar="FILE",
                       help="node config (TOML) for every process, e.g. [control] period")
     demo.set_defaults(func=_demo)
-    dev = sub.add_parser("can-devices", help="emulate the slave's CAN devices (drives, F/T "
-                         "sensor) on the buses of a hardware file, backed by the plant",
+    dev_help = ("emulate the slave's CAN devices (drives, F/T sensor) on the buses of a hardware "
+                "file, backed by the plant")
+    dev = sub.add_parser("can-devices", help=dev_help,
+                         description=_sentence(dev_help),
                          epilog=SERVICE_EXIT, formatter_class=raw)
     dev.add_argument("--hardware", required=True, help="hardware description (TOML)")
     dev.add_argument("--config", help="node config (TOML) with the [sim] scenario")
@@ -384,6 +400,7 @@ def main(argv: list[str] | None = None) -> int:
     if getattr(args, "jobs", 1) < 1:
         parser.error("--jobs must be >= 1")
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    cli.rate_limit_logging()
     raise_on_stop_signals()  # can-devices takes the signals over once its devices are up
     try:
         if EARLY_SIGNALS:  # one came while loading: deliver it again, to the handler now

@@ -30,12 +30,14 @@ from pathlib import Path
 
 import numpy as np
 
+from common.robots import robot_key
 from sim.config import load_config
 from sim.experiments import compute_metrics, json_safe  # noqa: F401 - re-exported
 
 logger = logging.getLogger(__name__)
 
 __all__ = ["free_port", "start_process", "stop_processes", "run_demo", "analyze",
+           "run_health", "hold_intervals", "format_summary", "StatusLine",
            "DEFAULT_CAN_HARDWARE", "STOP_TIMEOUT_S"]
 
 STOP_TIMEOUT_S = 2.5  # time the children get, all together, to exit after SIGTERM (s)
@@ -74,6 +76,126 @@ def stop_processes(procs: list[subprocess.Popen], timeout_s: float = STOP_TIMEOU
             proc.wait()
 
 
+class StatusLine:
+    """A one-line live status of the demo in the terminal, from the nodes' 20 Hz status keys.
+
+    The demo's own Zenoh session (peer, connected to the slave's endpoint, scouting off) only
+    subscribes to ``teleop/<robot>/{slave,master}/status``: it declares no publisher and no
+    liveliness token, so the nodes never take it for a peer. On a terminal the line is a
+    ``rich`` live display, rewritten a few times a second; elsewhere (a pipe, a CI log) it is
+    printed as a plain line every ``plain_every_s`` on stderr. A status sample that does not
+    decode to a map is ignored (the line is for reading, nothing acts on it).
+    """
+
+    def __init__(self, endpoint: str, robot_key: str, duration: float,
+                 plain_every_s: float = 2.0, stream=None):
+        self.endpoint, self.duration, self.plain_every_s = endpoint, duration, plain_every_s
+        self.stream = stream or sys.stderr
+        from common.transport import Keys
+
+        keys = Keys(robot_key)
+        self._keys = {"slave": keys.slave_status, "master": keys.master_status}
+        self.latest: dict[str, dict] = {}
+        self.engaged_at: float | None = None
+        self._session = None
+        self._live = None
+        self._last_plain = 0.0
+
+    def open(self) -> None:
+        import zenoh
+
+        from common.transport import ZenohSettings
+
+        settings = ZenohSettings(mode="peer", listen=(), connect=(self.endpoint,))
+        try:
+            self._session = zenoh.open(settings.to_config())
+            for side, key in self._keys.items():
+                self._session.declare_subscriber(
+                    key, lambda sample, side=side: self._on_status(side, sample))
+        except zenoh.ZError as exc:  # the status line is a convenience: the run goes on
+            logger.warning("no live status: %s", exc)
+            self.close()
+            return
+        from rich.console import Console
+        from rich.live import Live
+
+        console = Console(file=self.stream)
+        if console.is_terminal:
+            self._live = Live("", console=console, refresh_per_second=8, transient=False)
+            self._live.start()
+
+    def _on_status(self, side: str, sample) -> None:
+        import msgpack
+
+        try:
+            status = msgpack.unpackb(sample.payload.to_bytes(), raw=False)
+        except Exception:  # noqa: BLE001 - a sample we cannot read is not shown
+            return
+        if isinstance(status, dict):
+            self.latest[side] = status
+
+    def text(self, now: float) -> str:
+        """The line: the run's phase and time, the slave's state, both loops' rates, RTT."""
+        slave, master = self.latest.get("slave", {}), self.latest.get("master", {})
+        if self.engaged_at is None:
+            phase = "starting (slave up, operator pressing the dead-man)"
+        else:
+            phase = f"run {min(now - self.engaged_at, self.duration):4.1f}/{self.duration:g} s"
+        parts = [phase]
+        supervisor = slave.get("supervisor")
+        if isinstance(supervisor, dict):
+            parts.append(f"slave {str(supervisor.get('state', '?')).upper()}")
+        for name, status in (("slave", slave), ("master", master)):
+            loop = status.get("loop")
+            if isinstance(loop, dict) and loop.get("mean_period_us"):
+                try:
+                    rate = 1e6 / float(loop["mean_period_us"])
+                    parts.append(f"{name} {rate:4.0f} Hz, p99 late "
+                                 f"{float(loop.get('p99_lateness_us', 0.0)):.0f} us")
+                except (TypeError, ValueError, ZeroDivisionError):
+                    pass
+        rtt = (slave.get("loop") or {}).get("rtt") if isinstance(slave.get("loop"), dict) \
+            else None
+        if isinstance(rtt, dict) and rtt.get("samples"):
+            try:
+                parts.append(f"RTT p50 {float(rtt['p50_us']) / 1e3:.2f} ms")
+            except (KeyError, TypeError, ValueError):
+                pass
+        return " | ".join(parts)
+
+    def update(self, now: float) -> None:
+        line = self.text(now)
+        if self._live is not None:
+            self._live.update(line)
+        elif now - self._last_plain >= self.plain_every_s:
+            self._last_plain = now
+            print(line, file=self.stream, flush=True)
+
+    def wait(self, until, timeout_s: float) -> bool:
+        """Update the line every 0.1 s until ``until()`` is true (True) or ``timeout_s`` has
+        passed (False)."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            now = time.monotonic()
+            if until():
+                return True
+            if now >= deadline:
+                return False
+            self.update(now)
+            time.sleep(min(0.1, max(0.0, deadline - now)))
+
+    def close(self) -> None:
+        if self._live is not None:
+            self._live.stop()
+            self._live = None
+        if self._session is not None:
+            try:
+                self._session.close()
+            except Exception:  # noqa: BLE001 - best effort on the way out
+                pass
+            self._session = None
+
+
 def wait_for_line(path: Path, text: str, timeout_s: float) -> bool:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
@@ -81,6 +203,10 @@ def wait_for_line(path: Path, text: str, timeout_s: float) -> bool:
             return True
         time.sleep(0.02)
     return False
+
+
+def _log_has(path: Path, text: str) -> bool:
+    return path.exists() and text in path.read_text(errors="replace")
 
 
 def _percentiles(values: np.ndarray, scale: float = 1e-3) -> dict:
@@ -179,6 +305,30 @@ def analyze(slave_npz: Path, master_npz: Path, duration: float,
     }
 
 
+def hold_intervals(summary: dict) -> list[tuple[float, float]]:
+    """The slave's HOLD (and IDLE, FAULT) intervals within the plotted window, in seconds since
+    the first engagement, from the supervisor's transitions."""
+    events = summary["supervisor_events"]
+    engaged = [e for e in events if e["to"] == "engaged"]
+    t = summary["_traces"]["t"]
+    if not engaged or len(t) == 0:
+        return []
+    t0, end = engaged[0]["t_ns"], float(t[-1])
+    intervals, since = [], None
+    for e in events:
+        at = (e["t_ns"] - t0) / 1e9
+        if at <= 0.0:
+            continue
+        if e["to"] != "engaged" and since is None:
+            since = at
+        elif e["to"] == "engaged" and since is not None:
+            intervals.append((since, at))
+            since = None
+    if since is not None:
+        intervals.append((since, end))
+    return [(a, min(b, end)) for a, b in intervals if a < end]
+
+
 def plot(summary: dict, path: Path) -> None:
     import matplotlib
 
@@ -196,19 +346,86 @@ def plot(summary: dict, path: Path) -> None:
     ax2.plot(tr["t"], 1e3 * tr["x_m"], label="$x_m$", lw=1)
     if math.isfinite(tr["wall_x"]):
         ax2.axhline(1e3 * tr["wall_x"], color="k", ls=":", lw=0.8, label="wall")
+    for start, stop in hold_intervals(summary):
+        for ax in (ax1, ax2):
+            ax.axvspan(start, stop, color="tab:red", alpha=0.15, lw=0,
+                       label="HOLD" if ax is ax2 and start == hold_intervals(summary)[0][0]
+                       else None)
     ax2.set_ylabel("x from engagement (mm)")
     ax2.set_xlabel("time since engagement (s)")
     ax2.legend(loc="lower left")
     ax2.grid(alpha=0.3)
     where = " (slave on CAN, emulated devices)" if summary.get("slave_hal") == "can" else ""
-    fig.suptitle(f"Two processes over Zenoh{where}: position-position + MBFC, aluminum")
+    law = f"{summary['architecture']}{' + MBFC' if summary['mbfc'] else ''}"
+    fig.suptitle(f"Two processes over Zenoh{where}: {law}, {summary['environment']}")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
 
+#: A loop below this fraction of its nominal rate damages a run (the figures then describe a
+#: slower controller than the one configured).
+MIN_RATE_FRACTION = 0.95
+#: A run engaged for less than this fraction of the experiment is damaged.
+MIN_ENGAGED_FRACTION = 0.98
+
+
+def run_health(summary: dict, duration: float, stop_ns: int | None = None) -> dict:
+    """Whether the run measured what it set out to (a verdict for the summary).
+
+    A run is damaged when a loop ran below ``MIN_RATE_FRACTION`` of its rate, when the slave
+    went to HOLD (and engaged again, with new origins: the operator's handle may jump) during
+    the experiment, or when it was engaged for less than ``MIN_ENGAGED_FRACTION`` of it. The
+    supervisor's transitions at or after ``stop_ns`` (the demo's own stop: the master is
+    stopped first, the slave sees it go and HOLDs, then turns the torque off) are the normal
+    end of the run, not faults. Times are the nodes' monotonic clock, the demo's own on one
+    host.
+    """
+    events = summary["supervisor_events"]
+    engaged = [e for e in events if e["to"] == "engaged"]
+    rate = 1.0 / summary["period_s"]
+    reasons = []
+    for name in ("slave", "master"):
+        fraction = summary[f"{name}_loop"]["rate_hz"] / rate
+        if fraction < MIN_RATE_FRACTION:
+            reasons.append(f"the {name} loop ran at {100 * fraction:.0f} % of {rate:.0f} Hz")
+    if not engaged:
+        return {"ok": False, "reasons": ["the slave never engaged"], "holds": 0,
+                "re_engagements": 0, "engaged_fraction": 0.0, "stop_events": 0}
+    t0 = engaged[0]["t_ns"]
+    end = t0 + int(duration * 1e9)
+    if stop_ns is not None:
+        end = min(end, stop_ns)
+    during = [e for e in events if t0 < e["t_ns"] < end]
+    holds = [e for e in during if e["to"] == "hold"]
+    again = [e for e in during if e["to"] == "engaged"]
+    engaged_ns, since = 0, t0
+    for e in during:
+        if e["to"] != "engaged" and since is not None:
+            engaged_ns, since = engaged_ns + e["t_ns"] - since, None
+        elif e["to"] == "engaged" and since is None:
+            since = e["t_ns"]
+    if since is not None:
+        engaged_ns += end - since
+    fraction = engaged_ns / max(1, end - t0)
+    if holds:
+        first = holds[0]
+        reasons.append(f"{len(holds)} HOLD(s) during the run, the first "
+                       f"{(first['t_ns'] - t0) / 1e9:.2f} s after engaging ({first['reason']})")
+    if again:
+        reasons.append(f"{len(again)} re-engagement(s), each with new coupling origins")
+    if fraction < MIN_ENGAGED_FRACTION:
+        reasons.append(f"engaged for {100 * fraction:.0f} % of the run")
+    stop_events = sum(1 for e in events if stop_ns is not None and e["t_ns"] >= stop_ns)
+    return {"ok": not reasons, "reasons": reasons, "holds": len(holds),
+            "re_engagements": len(again), "engaged_fraction": fraction,
+            "stop_events": stop_events}
+
+
 def format_summary(summary: dict) -> str:
     sl, ml = summary["slave_loop"], summary["master_loop"]
+    health = summary.get("run_health")
+    damaged = health is not None and not health["ok"]
     rtt = summary["rtt_us"]["slave"]
     msgs = summary["messages"]
     lines = [
@@ -219,7 +436,8 @@ def format_summary(summary: dict) -> str:
         f"  force tracking F_e/F_h (last 1 s)  {summary['force_tracking_ratio']:.3f}",
         f"  RMS position error (last 2.5 s)    {summary['rms_position_error_mm']:.2f} mm",
         f"  contact stable                     {'yes' if summary['contact_stable'] else 'NO'}"
-        f"  (peak {summary['peak_contact_force_N']:.1f} N)",
+        f"  (peak {summary['peak_contact_force_N']:.1f} N)"
+        + ("  -- in a damaged run, see run health" if damaged else ""),
         f"  min slave-port energy              {summary['min_slave_port_energy_J']:.4f} J",
     ]
     for name, lp in (("slave", sl), ("master", ml)):
@@ -241,9 +459,21 @@ def format_summary(summary: dict) -> str:
         lines.append(f"  CAN HAL: {hal.get('missed_replies', 0)} missed replies, "
                      f"{hal.get('send_errors', 0)} send errors, {hal.get('error_frames', 0)} "
                      f"error frames, {hal.get('unclaimed_frames', 0)} unclaimed frames")
+    stop_ns = summary.get("stop_ns")
     lines.append("  supervisor events:")
     for tr in summary["supervisor_events"]:
-        lines.append(f"    {tr['from']} -> {tr['to']}: {tr['reason']}")
+        normal = stop_ns is not None and tr["t_ns"] >= stop_ns
+        lines.append(f"    {tr['from']} -> {tr['to']}: {tr['reason']}"
+                     + ("  (the demo's stop: normal)" if normal else ""))
+    if health is not None:
+        if health["ok"]:
+            lines.append(f"  run health: OK (both loops >= {100 * MIN_RATE_FRACTION:.0f} % of "
+                         f"their rate, engaged {100 * health['engaged_fraction']:.0f} % of the "
+                         "run, no HOLD)")
+        else:
+            lines.append("  run health: DAMAGED -- the figures above do not describe the "
+                         "controller as configured:")
+            lines.extend(f"    - {reason}" for reason in health["reasons"])
     return "\n".join(lines)
 
 
@@ -300,10 +530,19 @@ def run_demo(duration: float = 5.0, out: Path | None = None, port: int | None = 
                                               str(master_rec), *config_args,
                                               *(extra_master or [])], master_log)
             procs.append(master)
-            if not wait_for_line(slave_log, "-> engaged", 60.0):
-                raise RuntimeError("the slave never engaged:\n" + slave_log.read_text()[-2000:]
-                                   + master_log.read_text()[-2000:])
-            time.sleep(duration + 0.5)
+            status = StatusLine(endpoint, robot_key(robot or "paper_2dof"), duration)
+            status.open()
+            try:
+                if not status.wait(lambda: _log_has(slave_log, "-> engaged"), 60.0):
+                    raise RuntimeError("the slave never engaged:\n"
+                                       + slave_log.read_text()[-2000:]
+                                       + master_log.read_text()[-2000:])
+                status.engaged_at = time.monotonic()
+                status.wait(lambda: False, duration + 0.5)
+                status.update(time.monotonic())
+            finally:
+                status.close()
+            stop_ns = time.monotonic_ns()  # the nodes' clock: transitions after it are the stop
             for proc in (master, slave):  # the master first: the slave sees it go, and HOLDs
                 proc.send_signal(signal.SIGTERM)
                 proc.wait(timeout=60)
@@ -325,6 +564,8 @@ def run_demo(duration: float = 5.0, out: Path | None = None, port: int | None = 
                                    + devices_log.read_text()[-2000:])
             truth = devices_rec
         summary = analyze(slave_rec, master_rec, duration, truth)
+        summary["stop_ns"] = stop_ns
+        summary["run_health"] = run_health(summary, duration, stop_ns)
         if out is not None:
             out.mkdir(parents=True, exist_ok=True)
             plot(summary, out / "demo_impact.png")
