@@ -413,5 +413,15 @@ def main(argv: list[str] | None = None) -> int:
         return exc.exit_status
 
 
+def demo_main() -> int:
+    """The ``twoport-demo`` console script: ``python -m sim demo``."""
+    return main(["demo", *sys.argv[1:]])
+
+
+def experiments_main() -> int:
+    """The ``twoport-experiments`` console script: ``python -m sim experiments``."""
+    return main(["experiments", *sys.argv[1:]])
+
+
 if __name__ == "__main__":
     raise SystemExit(main())
