@@ -5,7 +5,7 @@ arm); each side maps its control force to joints through its own ``J^T``. The ha
 measured signals: positions, velocities and forces (:class:`PeerSignals`), so they run unchanged
 in one lockstep process or in two processes with a network between them.
 
-Sign conventions (ARCHITECTURE.md, eq. 88): ``F_cm`` is the control force on the master device,
+Sign conventions (docs/architecture.md, eq. 88): ``F_cm`` is the control force on the master device,
 ``F_cs`` the control force on the slave (the desired force ``F_d`` of the slave 2-port, and the
 input of MBFC), ``F_e`` the force the slave applies on the environment, ``F_h`` the force of the
 operator on the master. The coupling error is measured from origins fixed at engagement::

@@ -157,7 +157,7 @@ def test_contact_stability_as_in_the_paper(matrix):
 
 
 def test_four_channel_without_mbfc_on_aluminum_bounces_unless_the_master_saturates():
-    """README, 'Where the simulation disagrees': the shipped master HAL clips its force at
+    """docs/results.md, 'Where the simulation disagrees': the shipped master HAL clips its force at
     ``master.force_limit`` (20 N). At the impact on aluminum, 4-channel without MBFC asks the
     device for more than that; the clip caps the energy the force channel puts into the loop
     and the contact settles. With a device that never saturates the paper's bounce returns:
@@ -183,7 +183,7 @@ def test_four_channel_without_mbfc_on_aluminum_bounces_unless_the_master_saturat
 
 def test_slave_port_stays_passive_with_mbfc(matrix):
     """min E(t) of eq. 5: the MBFC slave port does not give out net energy (up to the 1 kHz
-    sampling of a noisy, filtered force sensor, which the README quantifies)."""
+    sampling of a noisy, filtered force sensor, which docs/results.md quantifies)."""
     runs, _, _ = matrix
     for key, run in runs.items():
         if key[1]:
@@ -191,7 +191,7 @@ def test_slave_port_stays_passive_with_mbfc(matrix):
 
 
 def test_stated_disagreement_aluminum_calibration(matrix):
-    """README, 'Where the simulation disagrees': on aluminum without MBFC the arm sticks at
+    """docs/results.md, 'Where the simulation disagrees': on aluminum without MBFC the arm sticks at
     impact, so the contact force is set by the impact, not by friction's 50 % deficit."""
     runs, _, _ = matrix
     ratio = runs[("position-position", False, "aluminum")]["force_tracking_ratio"]

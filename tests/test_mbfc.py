@@ -198,7 +198,7 @@ def test_negative_epsilon_makes_the_slave_port_active():
     The push puts F_d * distance = 0.05 J into the port before impact; with eps = -0.5 the
     port then *delivers* joules more than it received. With eps = 0.3 it stays passive.
     (At the paper's eps = 0.01 this frictionless axis against a 5e4 N/m wall leaks about
-    0.01 J through the 1 kHz sampling of F_e; see the README's notes on the simulation.)
+    0.01 J through the 1 kHz sampling of F_e; see docs/results.md's notes on the simulation.)
     """
     active = push_into_wall(-0.5, STIFF, NO_FRICTION)
     passive = push_into_wall(0.3, STIFF, NO_FRICTION)

@@ -77,7 +77,7 @@ def test_every_shipped_robot_has_a_profile_that_fits_it():
 
 
 def test_the_paper_robots_profile_is_the_calibrated_default_world():
-    """The experiments' defaults (and the README's figures) are the paper arm's profile."""
+    """The experiments' defaults (and docs/results.md's figures) are the paper arm's profile."""
     profile = load_profile("paper_2dof")
     assert with_profile(ExperimentConfig(), profile) == ExperimentConfig()
     assert profile.node_config() == NodeConfig()

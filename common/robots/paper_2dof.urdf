@@ -1,6 +1,6 @@
 <?xml version="1.0"?>
 <!--
-  The 2-DOF planar slave of Hart & Niemeyer, Table 2 (with the errata of ARCHITECTURE.md).
+  The 2-DOF planar slave of Hart & Niemeyer, Table 2 (with the errata of docs/architecture.md).
 
   The arm lies in the world x-y plane, both joint axes along +z, and q = 0 points along +x.
   Link inertias are about each link's centre of mass (eq. 83 adds m_i r_i^2 by the parallel-axis
