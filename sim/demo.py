@@ -163,11 +163,12 @@ class StatusLine:
                 pass
         return " | ".join(parts)
 
-    def update(self, now: float) -> None:
+    def update(self, now: float, force: bool = False) -> None:
+        """Show the line (a plain one only every ``plain_every_s``, or when ``force``)."""
         line = self.text(now)
         if self._live is not None:
             self._live.update(line)
-        elif now - self._last_plain >= self.plain_every_s:
+        elif force or now - self._last_plain >= self.plain_every_s:
             self._last_plain = now
             print(line, file=self.stream, flush=True)
 
@@ -373,7 +374,9 @@ MIN_ENGAGED_FRACTION = 0.98
 def run_health(summary: dict, duration: float, stop_ns: int | None = None) -> dict:
     """Whether the run measured what it set out to (a verdict for the summary).
 
-    A run is damaged when a loop ran below ``MIN_RATE_FRACTION`` of its rate, when the slave
+    A run is damaged when a loop ran below ``MIN_RATE_FRACTION`` of its rate (the slave's
+    counted in the experiment's window from its recorded cycles, a skipped deadline leaving no
+    cycle; the master's over its whole run), when the slave
     went to HOLD (and engaged again, with new origins: the operator's handle may jump) during
     the experiment, or when it was engaged for less than ``MIN_ENGAGED_FRACTION`` of it. The
     supervisor's transitions at or after ``stop_ns`` (the demo's own stop: the master is
@@ -385,10 +388,15 @@ def run_health(summary: dict, duration: float, stop_ns: int | None = None) -> di
     engaged = [e for e in events if e["to"] == "engaged"]
     rate = 1.0 / summary["period_s"]
     reasons = []
-    for name in ("slave", "master"):
-        fraction = summary[f"{name}_loop"]["rate_hz"] / rate
+    t = np.asarray(summary.get("_traces", {}).get("t", ()))
+    rates = {"slave": summary["slave_loop"]["rate_hz"], "master": summary["master_loop"]["rate_hz"]}
+    if t.size >= 2 and t[-1] > t[0]:  # the slave's cycles recorded during the experiment
+        rates["slave"] = (t.size - 1) / (t[-1] - t[0])
+    for name, hz in rates.items():
+        fraction = hz / rate
         if fraction < MIN_RATE_FRACTION:
-            reasons.append(f"the {name} loop ran at {100 * fraction:.0f} % of {rate:.0f} Hz")
+            reasons.append(f"the {name} loop ran at {100 * fraction:.0f} % of {rate:.0f} Hz"
+                           + (" during the run" if name == "slave" and t.size >= 2 else ""))
     if not engaged:
         return {"ok": False, "reasons": ["the slave never engaged"], "holds": 0,
                 "re_engagements": 0, "engaged_fraction": 0.0, "stop_events": 0}
@@ -419,7 +427,7 @@ def run_health(summary: dict, duration: float, stop_ns: int | None = None) -> di
     stop_events = sum(1 for e in events if stop_ns is not None and e["t_ns"] >= stop_ns)
     return {"ok": not reasons, "reasons": reasons, "holds": len(holds),
             "re_engagements": len(again), "engaged_fraction": fraction,
-            "stop_events": stop_events}
+            "stop_events": stop_events, "rate_hz": rates}
 
 
 def format_summary(summary: dict) -> str:
@@ -539,7 +547,7 @@ def run_demo(duration: float = 5.0, out: Path | None = None, port: int | None = 
                                        + master_log.read_text()[-2000:])
                 status.engaged_at = time.monotonic()
                 status.wait(lambda: False, duration + 0.5)
-                status.update(time.monotonic())
+                status.update(time.monotonic(), force=True)
             finally:
                 status.close()
             stop_ns = time.monotonic_ns()  # the nodes' clock: transitions after it are the stop

@@ -22,7 +22,7 @@ T0 = 10_000_000_000  # the first engagement (ns, the nodes' monotonic clock)
 
 
 def summary_with(events, slave_hz=1000.0, master_hz=1000.0, duration=5.0) -> dict:
-    t = np.arange(0.0, duration, 1e-3)
+    t = np.arange(0.0, duration, 1.0 / slave_hz)  # the slave's recorded cycles
     return {
         "architecture": "position-position", "mbfc": True, "environment": "aluminum",
         "period_s": 1e-3, "duration_s": duration, "force_tracking_ratio": 1.0,
@@ -77,7 +77,7 @@ def test_a_slow_slave_is_flagged_and_stable_yes_carries_the_flag():
     text = demo.format_summary(summary)
     assert "contact stable                     yes  (peak 20.0 N)  -- in a damaged run" in text
     assert "run health: DAMAGED" in text
-    assert "the slave loop ran at 34 % of 1000 Hz" in text
+    assert "the slave loop ran at 34 % of 1000 Hz during the run" in text
     assert "engaged for 41 % of the run" in text
     assert "1 HOLD(s) during the run, the first 2.05 s after engaging (cycle 12 ms late)" in text
 
@@ -219,3 +219,16 @@ def test_a_slave_without_a_master_says_where_it_listens():
                             text=True, timeout=60)
     assert result.returncode == 0, result.stderr
     assert f"waiting for a master on {endpoint}" in result.stderr
+
+
+def test_the_status_line_reads_the_nodes_status_maps():
+    line = demo.StatusLine("tcp/127.0.0.1:1", "paper_2dof", duration=5.0)
+    assert line.text(0.0).startswith("starting")
+    line.latest["slave"] = {"supervisor": {"state": "engaged"},
+                            "loop": {"mean_period_us": 1250.0, "p99_lateness_us": 830.0,
+                                     "rtt": {"samples": 10, "p50_us": 640.0}}}
+    line.latest["master"] = {"loop": "not a map"}  # ignored, not a crash
+    line.engaged_at = 10.0
+    assert line.text(12.5) == ("run  2.5/5 s | slave ENGAGED | slave  800 Hz, p99 late 830 us | "
+                               "RTT p50 0.64 ms")
+    assert line.text(99.0).startswith("run  5.0/5 s")

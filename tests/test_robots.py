@@ -202,9 +202,9 @@ def test_a_3dof_urdf_the_project_does_not_ship_runs_the_impact_experiment(tmp_pa
 
 def test_a_3dof_urdf_runs_the_two_process_demo(tmp_path):
     """``python -m sim demo --robot arm3.urdf``: both processes take the robot, its profile
-    and its key namespace (teleop/arm3/...), engage, and drive the arm into the block. Only
-    what a loaded machine cannot spoil is asserted (the lockstep test above checks the
-    physics)."""
+    and its key namespace (teleop/arm3/...), and engage; the demo shows its status line and
+    judges the run's health. Only what a loaded machine cannot spoil is asserted (the lockstep
+    test above checks the physics)."""
     urdf = write_arm3(tmp_path)
     result = subprocess.run([sys.executable, "-m", "sim", "demo", "--robot", str(urdf),
                              "--duration", "2", "--out", str(tmp_path / "out"), "--json",
@@ -214,7 +214,11 @@ def test_a_3dof_urdf_runs_the_two_process_demo(tmp_path):
     summary = json.loads((tmp_path / "demo.json").read_text())
     assert summary["supervisor_events"][0]["to"] == "engaged"
     assert summary["slave_loop"]["cycles"] > 1000
-    assert summary["peak_contact_force_N"] > 1.0  # the arm reached the block
+    # (whether it reaches the block in time depends on the machine's load: the plant runs one
+    # period per slave cycle, so a slow slave's world runs slow; the lockstep test above
+    # checks the contact)
+    assert "| slave ENGAGED" in result.stderr  # the live status line, plain on a pipe
+    assert "run health:" in result.stdout
     slave_log = (tmp_path / "out" / "slave.log").read_text()
     assert "robot arm3" in slave_log or "arm3.urdf" in slave_log
     assert "'arm3'" in slave_log  # the link's key namespace
