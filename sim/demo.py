@@ -138,27 +138,32 @@ class StatusLine:
         """The line: the run's phase and time, the slave's state, both loops' rates, RTT."""
         slave, master = self.latest.get("slave", {}), self.latest.get("master", {})
         if self.engaged_at is None:
-            phase = "starting (slave up, operator pressing the dead-man)"
+            phase = "starting: waiting for the dead-man"
         else:
             phase = f"run {min(now - self.engaged_at, self.duration):4.1f}/{self.duration:g} s"
         parts = [phase]
         supervisor = slave.get("supervisor")
         if isinstance(supervisor, dict):
             parts.append(f"slave {str(supervisor.get('state', '?')).upper()}")
+        rates, late = [], None
         for name, status in (("slave", slave), ("master", master)):
             loop = status.get("loop")
             if isinstance(loop, dict) and loop.get("mean_period_us"):
                 try:
-                    rate = 1e6 / float(loop["mean_period_us"])
-                    parts.append(f"{name} {rate:4.0f} Hz, p99 late "
-                                 f"{float(loop.get('p99_lateness_us', 0.0)):.0f} us")
+                    rates.append(f"{name} {1e6 / float(loop['mean_period_us']):.0f} Hz")
+                    if name == "slave":
+                        late = float(loop.get("p99_lateness_us", 0.0)) / 1e3
                 except (TypeError, ValueError, ZeroDivisionError):
                     pass
-        rtt = (slave.get("loop") or {}).get("rtt") if isinstance(slave.get("loop"), dict) \
-            else None
+        if rates:
+            parts.append(", ".join(rates))
+        if late is not None:
+            parts.append(f"late p99 {late:.2f} ms")
+        loop = slave.get("loop")
+        rtt = loop.get("rtt") if isinstance(loop, dict) else None
         if isinstance(rtt, dict) and rtt.get("samples"):
             try:
-                parts.append(f"RTT p50 {float(rtt['p50_us']) / 1e3:.2f} ms")
+                parts.append(f"RTT {float(rtt['p50_us']) / 1e3:.2f} ms")
             except (KeyError, TypeError, ValueError):
                 pass
         return " | ".join(parts)
@@ -167,7 +172,9 @@ class StatusLine:
         """Show the line (a plain one only every ``plain_every_s``, or when ``force``)."""
         line = self.text(now)
         if self._live is not None:
-            self._live.update(line)
+            from rich.text import Text
+
+            self._live.update(Text(line, no_wrap=True, overflow="ellipsis"))
         elif force or now - self._last_plain >= self.plain_every_s:
             self._last_plain = now
             print(line, file=self.stream, flush=True)

@@ -229,6 +229,6 @@ def test_the_status_line_reads_the_nodes_status_maps():
                                      "rtt": {"samples": 10, "p50_us": 640.0}}}
     line.latest["master"] = {"loop": "not a map"}  # ignored, not a crash
     line.engaged_at = 10.0
-    assert line.text(12.5) == ("run  2.5/5 s | slave ENGAGED | slave  800 Hz, p99 late 830 us | "
-                               "RTT p50 0.64 ms")
+    assert line.text(12.5) == ("run  2.5/5 s | slave ENGAGED | slave 800 Hz | late p99 0.83 ms | "
+                               "RTT 0.64 ms")
     assert line.text(99.0).startswith("run  5.0/5 s")
