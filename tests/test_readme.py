@@ -80,3 +80,26 @@ def test_the_code_cites_the_architecture_page_that_is_in_the_repository():
                             "slave", "master", "deploy", "bench", "docs"], cwd=ROOT,
                            capture_output=True, text=True)
     assert cited.stdout == "", cited.stdout
+
+
+def test_the_configuration_examples_load():
+    """Every TOML example of docs/configuration.md is a valid node or experiment config."""
+    import tempfile
+
+    from common.robots import load_node_setup
+    from sim.config import load_config
+    from sim.hal import scenario_from
+
+    text = (ROOT / "docs" / "configuration.md").read_text(encoding="utf-8")
+    examples = re.findall(r"```toml\n(.*?)```", text, re.S)
+    assert len(examples) >= 3
+    node_example, *experiment_examples = examples
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "node.toml"
+        path.write_text(node_example)
+        node, sim, _ = load_node_setup(path)
+        assert node.law == "four-channel" and scenario_from(node, sim).operator.target_force == 6
+        for i, example in enumerate(experiment_examples):
+            path = Path(tmp) / f"experiment{i}.toml"
+            path.write_text(example)
+            load_config(path)

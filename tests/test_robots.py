@@ -222,3 +222,14 @@ def test_a_3dof_urdf_runs_the_two_process_demo(tmp_path):
     slave_log = (tmp_path / "out" / "slave.log").read_text()
     assert "robot arm3" in slave_log or "arm3.urdf" in slave_log
     assert "'arm3'" in slave_log  # the link's key namespace
+
+
+def test_the_profile_in_docs_robots_md_fits_the_test_arm(tmp_path):
+    """docs/robots.md's example profile is a valid profile of this arm (examples run in CI)."""
+    import re
+
+    text = (ROOT / "docs" / "robots.md").read_text(encoding="utf-8")
+    example = re.search(r"```toml\n(.*?)```", text, re.S).group(1)
+    urdf = write_arm3(tmp_path, example)
+    profile = load_profile(str(urdf))
+    assert profile.q0 == (0.0, 1.5, -1.0) and profile.torque_limit == (20.0, 15.0, 8.0)
