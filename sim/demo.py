@@ -517,6 +517,7 @@ def run_demo(duration: float = 5.0, out: Path | None = None, port: int | None = 
         slave_log, master_log = tmp / "slave.log", tmp / "master.log"
         devices_rec, devices_log = tmp / "devices.npz", tmp / "devices.log"
         procs: list[subprocess.Popen] = []
+        status: StatusLine | None = None
         try:
             if slave_hal == "can":
                 devices = start_process("sim", ["can-devices", "--hardware", hardware,
@@ -547,22 +548,21 @@ def run_demo(duration: float = 5.0, out: Path | None = None, port: int | None = 
             procs.append(master)
             status = StatusLine(endpoint, robot_key(robot or "paper_2dof"), duration)
             status.open()
-            try:
-                if not status.wait(lambda: _log_has(slave_log, "-> engaged"), 60.0):
-                    raise RuntimeError("the slave never engaged:\n"
-                                       + slave_log.read_text()[-2000:]
-                                       + master_log.read_text()[-2000:])
-                status.engaged_at = time.monotonic()
-                status.wait(lambda: False, duration + 0.5)
-                status.update(time.monotonic(), force=True)
-            finally:
-                status.close()
+            if not status.wait(lambda: _log_has(slave_log, "-> engaged"), 60.0):
+                raise RuntimeError("the slave never engaged:\n" + slave_log.read_text()[-2000:]
+                                   + master_log.read_text()[-2000:])
+            status.engaged_at = time.monotonic()
+            status.wait(lambda: False, duration + 0.5)
+            status.update(time.monotonic(), force=True)
+            status.close()
             stop_ns = time.monotonic_ns()  # the nodes' clock: transitions after it are the stop
             for proc in (master, slave):  # the master first: the slave sees it go, and HOLDs
                 proc.send_signal(signal.SIGTERM)
                 proc.wait(timeout=60)
         except BaseException:  # failed or interrupted: stop everything promptly
             stop_processes(procs)
+            if status is not None:  # after the children: its session is not on the way
+                status.close()
             raise
         try:  # done: the device emulators (still serving) may need longer to write their record
             stop_processes(procs, timeout_s=30.0)
