@@ -63,8 +63,9 @@ def test_cia402_hal_returns_the_per_mille_torque_the_drives_apply():
         applied = hal.write(0, np.array([0.1234567, -0.0421]))
         for drive, value in zip(hal.drives, applied, strict=True):
             c = drive.config
-            permille = drive.commanded_permille
-            assert value == permille_to_joint_torque(c, permille)  # exactly the frame's torque
+            assert value == drive.applied_torque_joint_Nm
+            permille = round(1000.0 * value / (c.direction * c.gear_ratio * c.rated_torque))
+            assert value == permille_to_joint_torque(c, permille)  # a whole per-mille torque
         assert not np.array_equal(applied, [0.1234567, -0.0421])  # rounding did happen
         assert np.abs(applied - [0.1234567, -0.0421]).max() <= max(
             0.5e-3 * d.config.gear_ratio * d.config.rated_torque for d in hal.drives)

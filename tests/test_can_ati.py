@@ -39,7 +39,7 @@ from common.can.ati import (
     status_errors,
 )
 from common.hal import HalError
-from sim.can_devices.ati_sensor import (
+from sim.can_devices.ati.sensor import (
     DEFAULT_COUNTS_PER_FORCE,
     DEFAULT_COUNTS_PER_TORQUE,
     AtiSensorEmulator,

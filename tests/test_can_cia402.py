@@ -1,7 +1,7 @@
 """CiA 402 torque drive: byte-exact codec transcripts, and the driver against the emulated drive.
 
 The integration tests run :class:`common.can.cia402.Cia402Drive` and
-:class:`sim.can_devices.cia402_drive.EmulatedCia402Drive` on both sides of a python-can
+:class:`sim.can_devices.cia402.drive.EmulatedCia402Drive` on both sides of a python-can
 ``virtual`` channel in this process (a fresh channel per test); a third "spy" bus on the same
 channel sees every frame either side sends. Expected bytes are written by hand from CiA 301
 (SDO, NMT, EMCY) and CiA 402 (objects, statusword, controlword).
@@ -36,8 +36,6 @@ from common.can.cia402 import (
     decode_tpdo2,
     emcy_text,
     encode_rpdo1,
-    encode_tpdo1,
-    encode_tpdo2,
     joint_angle_to_counts,
     joint_torque_to_permille,
     joint_velocity_to_units,
@@ -48,7 +46,8 @@ from common.can.cia402 import (
     sync_frame,
     velocity_units_to_joint,
 )
-from sim.can_devices.cia402_drive import (
+from common.can.cia402.objects import TPDO1, TPDO2
+from sim.can_devices.cia402.drive import (
     EmulatedCia402Drive,
     InertiaViscousJoint,
     device_transition,
@@ -438,7 +437,7 @@ def test_constant_torque_matches_the_closed_form(rig):
     assert worst_velocity <= angle_quantum  # velocity in counts/s: same quantum per second
     assert reading.velocity_rad_s == pytest.approx(6.318, abs=1e-3)  # 10 (1 - e^-0.999)
     assert reading.torque_Nm == pytest.approx(torque_joint)  # torque actual 0x6077
-    assert rig.drive.commanded_torque_joint_Nm == pytest.approx(torque_joint)
+    assert rig.drive.applied_torque_joint_Nm == pytest.approx(torque_joint)
     assert rig.emulator.applied_motor_torque_Nm == pytest.approx(-0.2)  # reversed, / gear
     assert rig.drive.counters.garbage == 0
 
@@ -450,7 +449,7 @@ def test_torque_beyond_the_limit_is_clipped_on_the_wire(rig):
     frames = rig.drive.command_frames(50.0)
     assert [(f.arbitration_id, bytes(f.data)) for f in frames] == [
         (0x200 + NODE, encode_rpdo1(0x000F, -1000))]
-    assert rig.drive.commanded_torque_joint_Nm == pytest.approx(5.0)
+    assert rig.drive.applied_torque_joint_Nm == pytest.approx(5.0)
     assert rig.drive.counters.clipped == 1
     for f in frames:
         rig.host_bus.send(f)
@@ -468,7 +467,7 @@ def test_nan_is_refused_and_nothing_is_sent(rig):
         with pytest.raises(ValueError):
             rig.drive.command_frames(bad)
     assert rig.drive.counters.refused == 3
-    assert rig.drive.commanded_torque_joint_Nm == 0.0
+    assert rig.drive.applied_torque_joint_Nm == 0.0
     time.sleep(0.05)
     assert rig.spied() == []
 
@@ -488,7 +487,7 @@ def test_injected_fault_latches_and_commands_zero_torque(rig):
     assert reading.emcy.code == 0x2310 and reading.emcy.register == 0x03
     frames = rig.drive.command_frames(2.0)
     assert bytes(frames[0].data) == encode_rpdo1(0x0000, 0)  # disable voltage, no torque
-    assert rig.drive.commanded_torque_joint_Nm == 0.0
+    assert rig.drive.applied_torque_joint_Nm == 0.0
     rig.cycle(2.0)
     assert rig.emulator.applied_motor_torque_Nm == 0.0
     with pytest.raises(DriveStateError):
@@ -561,7 +560,7 @@ def test_drive_dropping_out_is_a_fault_not_re_enabled(rig):
     for _ in range(10):
         rig.cycle(2.0)
     assert rig.emulator.power_state is PowerState.SWITCH_ON_DISABLED
-    assert rig.drive.commanded_torque_joint_Nm == 0.0
+    assert rig.drive.applied_torque_joint_Nm == 0.0
 
 
 def test_overspeed_trips():
@@ -683,8 +682,8 @@ def test_modes_of_operation_display_is_polled_until_cst():
 
 
 def _tpdos(position_counts: int) -> list[can.Message]:
-    return [frame(0x180 + NODE, encode_tpdo1(0x0237, position_counts).hex()),
-            frame(0x280 + NODE, encode_tpdo2(0, 0).hex())]
+    return [frame(0x180 + NODE, TPDO1.pack(0x0237, position_counts).hex()),
+            frame(0x280 + NODE, TPDO2.pack(0, 0).hex())]
 
 
 def test_a_late_tpdo_is_never_the_next_cycles_sample():

@@ -236,7 +236,7 @@ def test_error_frames_are_counted_and_a_run_of_them_is_a_fault(kind):
             hal.write(k, np.zeros(2))
         assert hal.state is LifecycleState.FAULT and k == 7  # the third such cycle in a row
         assert "error frames in 3 cycles in a row" in hal.fault_reason
-        assert all(d.commanded_torque_joint_Nm == 0.0 for d in hal.drives)
+        assert all(d.applied_torque_joint_Nm == 0.0 for d in hal.drives)
     finally:
         teardown(host, hal, dbus, hbus)
 

@@ -30,7 +30,7 @@ from common.can.mit import (
     unpack_reply,
 )
 from common.hal import HalError
-from sim.can_devices.mit_motor import InertiaPlant, MitMotorEmulator
+from sim.can_devices.mit.motor import InertiaPlant, MitMotorEmulator
 
 AK80_9 = MODEL_LIMITS["AK80-9"]
 DT = 1e-3

@@ -446,7 +446,7 @@ def test_mit_enable_and_torque_off_frames_go_through_the_hals_counted_send(monke
 
 def test_emulated_mit_can_timeout_drops_the_command():
     from common.can.mit import ENTER_MOTOR_MODE, MODEL_LIMITS, pack_command
-    from sim.can_devices.mit_motor import MitMotorEmulator
+    from sim.can_devices.mit.motor import MitMotorEmulator
 
     now = [0.0]
     host = can.Bus(interface="virtual", channel="mit-timeout")

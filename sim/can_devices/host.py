@@ -50,9 +50,9 @@ from common.can.cia402 import PowerState
 from common.can.hal import rotation_rpy
 from common.can.hardware import DeadmanInput, DriveConfig, HardwareConfig
 from common.recording import Recorder
-from sim.can_devices.ati_sensor import AtiSensorEmulator
-from sim.can_devices.cia402_drive import EmulatedCia402Drive
-from sim.can_devices.mit_motor import MitMotorEmulator
+from sim.can_devices.ati.sensor import AtiSensorEmulator
+from sim.can_devices.cia402.drive import EmulatedCia402Drive
+from sim.can_devices.mit.motor import MitMotorEmulator
 from sim.plant import SlavePlant
 
 logger = logging.getLogger(__name__)

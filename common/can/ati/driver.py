@@ -1,346 +1,58 @@
-"""ATI F/T sensor over CAN (Net CAN OEM / CAN OEM protocol): codec and driver.
-
-The sensor answers requests; it never transmits on its own. Every frame, request or response,
-uses the standard 11-bit id ``(base_id << 4) | opcode``: a 7-bit base id (set on the device)
-and a 4-bit opcode. Multi-byte values are big-endian; gauges are signed 16-bit, the calibration
-matrix IEEE-754 single precision, the counts per unit unsigned 32-bit.
-
-======  ==========================  =========================================================
-opcode  request (data)              response(s) (opcode: data)
-======  ==========================  =========================================================
-0x0     read gauges                 0x0: status u16, g0, g2, g4 (8 bytes);
-                                    0x1: g1, g3, g5 (6 bytes)
-0x2     read matrix row (row 0..5)  0x2: M[row,0], M[row,1]; 0x3: M[row,2], M[row,3];
-                                    0x4: M[row,4], M[row,5]   (float32 pairs, 8 bytes each)
-0x5     read serial number          0x5: 8 ASCII bytes, NUL padded
-0x6     set active calibration (i)  0x6: the active calibration index (1 byte)
-0x7     read counts per unit        0x7: counts per force u32, counts per torque u32
-0x8     read unit codes             0x8: force unit code, torque unit code (1 byte each)
-0xC     reset                       none
-0xF     read firmware version       0xF: major, minor, build u16
-======  ==========================  =========================================================
-
-Rows of the matrix are Fx, Fy, Fz, Tx, Ty, Tz; columns gauges 0..5. The wrench in the sensor
-frame, in the calibration's units, is::
-
-    wrench = (M @ (gauges - bias)) / [cpf, cpf, cpf, cpt, cpt, cpt]
-
-and :class:`AtiFtSensor` scales counts per unit to counts per N and per N m with the unit codes
-(force 1 lbf, 2 N, 3 klbf, 4 kN, 5 kgf, 6 gf; torque 1 lbf in, 2 lbf ft, 3 N m, 4 N mm,
-5 kgf cm, 6 kN m), so readings are SI.
-
-Status word bits: 0 watchdog reset, 1 DAC/ADC check too high, 2 DAC/ADC check too low,
-3 artificial analog ground out of range, 4 supply voltage too high, 5 supply voltage too low,
-6 bad active calibration, 7 EEPROM failure, 8 configuration invalid, 11 sensor temperature too
-high, 12 sensor temperature too low, 14 CAN bus error, 15 any error; 9, 10 and 13 reserved.
-
-Sources: the opcode table, byte order, frame split and status bits agree in four public drivers
-of this sensor (the ROS package ati_netcanoem_ft_driver, griloHBG/ati-netcanoem-cpp citing ATI
-document 9610-05-1030, KITrobotics/ati_force_torque, and the hal_ati_ft_mini45 Python driver);
-the unit codes are those of the ATI Net F/T manual. ATI's own CAN manual was not available.
-What could not be confirmed, and is ASSUMED here (each defined once, in the constants below):
-
-- ``REQUEST_PAD``: a request without an argument carries one 0x00 data byte (one public driver
-  sends none, one sends a zero byte; the sensor is expected to ignore it either way).
-- ``STATUS_GAUGE_SATURATION``: no source names a saturation bit. This module takes reserved
-  bit 9 as "gauge saturated", which the emulator sets, and *also* treats any gauge at the
-  16-bit rails (``GAUGE_MIN``/``GAUGE_MAX``) as saturated, which holds on a real sensor whatever
-  its status bits mean.
-- The sensor has no bias command in this protocol: :meth:`AtiFtSensor.tare` is a software bias
-  (the mean of N fresh gauge samples, subtracted before the matrix, as ATI's own software does).
+"""The ATI F/T sensor driver (package docstring for the protocol).
 """
 
 from __future__ import annotations
 
 import logging
 import math
-import struct
 import time
-from collections.abc import Sequence
 from dataclasses import dataclass
 
 import can
 import numpy as np
 
+from common.can.ati.codec import (
+    decode_counts_per_unit,
+    decode_matrix_row,
+    decode_serial,
+    decode_unit_codes,
+    frame_id,
+    gauge_request,
+    gauges_to_wrench,
+    is_saturated,
+    matrix_row_request,
+    request,
+    set_calibration_request,
+    status_errors,
+)
+from common.can.ati.objects import (
+    _GAUGE_A,
+    _GAUGE_B,
+    BASE_ID_MAX,
+    FORCE_UNITS,
+    OP_COUNTS_PER_UNIT,
+    OP_GAUGES_B,
+    OP_MATRIX_A,
+    OP_MATRIX_B,
+    OP_MATRIX_C,
+    OP_READ_GAUGES,
+    OP_SERIAL,
+    OP_SET_CALIBRATION,
+    OP_UNIT_CODES,
+    STATUS_GAUGE_SATURATION,
+    TORQUE_UNITS,
+)
 from common.can.errors import DeviceAbsentError, DeviceProtocolError
 from common.hal import HalError
 
 logger = logging.getLogger(__name__)
 
 __all__ = [
-    "DeviceAbsentError",
-    "DeviceProtocolError",
-    "OP_READ_GAUGES",
-    "OP_GAUGES_B",
-    "OP_MATRIX_A",
-    "OP_MATRIX_B",
-    "OP_MATRIX_C",
-    "OP_SERIAL",
-    "OP_SET_CALIBRATION",
-    "OP_COUNTS_PER_UNIT",
-    "OP_UNIT_CODES",
-    "OP_RESET",
-    "OP_FIRMWARE",
-    "REQUEST_PAD",
-    "STATUS_BITS",
-    "STATUS_GAUGE_SATURATION",
-    "STATUS_ANY_ERROR",
-    "GAUGE_MIN",
-    "GAUGE_MAX",
-    "FORCE_UNITS",
-    "TORQUE_UNITS",
-    "frame_id",
-    "request",
-    "gauge_request",
-    "matrix_row_request",
-    "set_calibration_request",
-    "encode_gauge_frames",
-    "decode_gauge_frames",
-    "encode_matrix_row",
-    "decode_matrix_row",
-    "encode_counts_per_unit",
-    "decode_counts_per_unit",
-    "encode_serial",
-    "decode_serial",
-    "encode_unit_codes",
-    "decode_unit_codes",
-    "status_errors",
-    "is_saturated",
-    "gauges_to_wrench",
-    "FtSensorConfig",
-    "FtReading",
     "AtiCounters",
     "AtiFtSensor",
+    "FtReading",
+    "FtSensorConfig",
 ]
-
-# -- protocol constants (every assumption of the module docstring is here, once) ---------------
-
-OP_READ_GAUGES = 0x0  # request; also the first gauge response (status, g0, g2, g4)
-OP_GAUGES_B = 0x1  # second gauge response (g1, g3, g5)
-OP_MATRIX_A = 0x2  # request (row); also the response with columns 0, 1
-OP_MATRIX_B = 0x3  # response, columns 2, 3
-OP_MATRIX_C = 0x4  # response, columns 4, 5
-OP_SERIAL = 0x5
-OP_SET_CALIBRATION = 0x6
-OP_COUNTS_PER_UNIT = 0x7
-OP_UNIT_CODES = 0x8
-OP_RESET = 0xC
-OP_FIRMWARE = 0xF
-
-REQUEST_PAD = b"\x00"  # ASSUMED: data of a request without argument
-BASE_ID_MAX = 0x7F  # 7-bit base id
-
-STATUS_BITS: dict[int, str] = {
-    0: "watchdog reset",
-    1: "DAC/ADC check too high",
-    2: "DAC/ADC check too low",
-    3: "artificial analog ground out of range",
-    4: "supply voltage too high",
-    5: "supply voltage too low",
-    6: "bad active calibration",
-    7: "EEPROM failure",
-    8: "configuration invalid",
-    9: "gauge saturated",  # ASSUMED (reserved in the sources), see STATUS_GAUGE_SATURATION
-    11: "sensor temperature too high",
-    12: "sensor temperature too low",
-    14: "CAN bus error",
-    15: "any error",
-}
-STATUS_GAUGE_SATURATION = 1 << 9  # ASSUMED
-STATUS_ANY_ERROR = 1 << 15
-
-GAUGE_MIN = -32768  # a gauge at either rail is saturated
-GAUGE_MAX = 32767
-
-#: unit code -> (name, SI per unit): N per force unit, N m per torque unit.
-FORCE_UNITS: dict[int, tuple[str, float]] = {
-    1: ("lbf", 4.4482216152605),
-    2: ("N", 1.0),
-    3: ("klbf", 4448.2216152605),
-    4: ("kN", 1000.0),
-    5: ("kgf", 9.80665),
-    6: ("gf", 0.00980665),
-}
-TORQUE_UNITS: dict[int, tuple[str, float]] = {
-    1: ("lbf in", 4.4482216152605 * 0.0254),
-    2: ("lbf ft", 4.4482216152605 * 0.3048),
-    3: ("N m", 1.0),
-    4: ("N mm", 0.001),
-    5: ("kgf cm", 9.80665 * 0.01),
-    6: ("kN m", 1000.0),
-}
-
-_GAUGE_A = struct.Struct(">Hhhh")  # status, g0, g2, g4
-_GAUGE_B = struct.Struct(">hhh")  # g1, g3, g5
-_FLOAT_PAIR = struct.Struct(">ff")
-_COUNTS = struct.Struct(">II")
-_FIRMWARE = struct.Struct(">BBH")
-
-# -- codec -------------------------------------------------------------------------------------
-
-
-def frame_id(base_id: int, opcode: int) -> int:
-    """The 11-bit CAN id of ``opcode`` for the sensor at ``base_id``."""
-    if not 0 <= base_id <= BASE_ID_MAX:
-        raise ValueError(f"ATI base id must be 0..0x{BASE_ID_MAX:02X} (7 bits), got {base_id}")
-    if not 0 <= opcode <= 0xF:
-        raise ValueError(f"ATI opcode must be 0..0xF, got {opcode}")
-    return (base_id << 4) | opcode
-
-
-def request(base_id: int, opcode: int, argument: int | None = None) -> can.Message:
-    """A request frame: one argument byte, or :data:`REQUEST_PAD` when there is none."""
-    if argument is None:
-        data = REQUEST_PAD
-    elif 0 <= argument <= 0xFF:
-        data = bytes([argument])
-    else:
-        raise ValueError(f"request argument must be one byte, got {argument}")
-    return can.Message(arbitration_id=frame_id(base_id, opcode), data=data, is_extended_id=False)
-
-
-def gauge_request(base_id: int) -> can.Message:
-    """The per-cycle request: read the six strain gauges and the status word."""
-    return request(base_id, OP_READ_GAUGES)
-
-
-def matrix_row_request(base_id: int, row: int) -> can.Message:
-    """Read row ``row`` (0 Fx .. 5 Tz) of the active calibration matrix."""
-    if not 0 <= row <= 5:
-        raise ValueError(f"matrix row must be 0..5, got {row}")
-    return request(base_id, OP_MATRIX_A, row)
-
-
-def set_calibration_request(base_id: int, index: int) -> can.Message:
-    """Select the active calibration ``index`` (0..15)."""
-    if not 0 <= index <= 15:
-        raise ValueError(f"calibration index must be 0..15, got {index}")
-    return request(base_id, OP_SET_CALIBRATION, index)
-
-
-def encode_gauge_frames(status: int, gauges: Sequence[int]) -> tuple[bytes, bytes]:
-    """The two gauge responses (opcode 0: status, g0, g2, g4; opcode 1: g1, g3, g5)."""
-    g = [int(x) for x in gauges]
-    if len(g) != 6:
-        raise ValueError(f"six gauges expected, got {len(g)}")
-    return _GAUGE_A.pack(status, g[0], g[2], g[4]), _GAUGE_B.pack(g[1], g[3], g[5])
-
-
-def decode_gauge_frames(data_a: bytes, data_b: bytes) -> tuple[tuple[int, ...], int]:
-    """``(gauges g0..g5, status)`` from the two gauge responses.
-
-    Raises:
-        ValueError: wrong lengths (8 and 6 bytes).
-    """
-    if len(data_a) != _GAUGE_A.size or len(data_b) != _GAUGE_B.size:
-        raise ValueError(f"gauge responses are {_GAUGE_A.size} and {_GAUGE_B.size} bytes, got "
-                         f"{len(data_a)} and {len(data_b)}")
-    status, g0, g2, g4 = _GAUGE_A.unpack(bytes(data_a))
-    g1, g3, g5 = _GAUGE_B.unpack(bytes(data_b))
-    return (g0, g1, g2, g3, g4, g5), status
-
-
-def encode_matrix_row(row: Sequence[float]) -> tuple[bytes, bytes, bytes]:
-    """The three matrix responses of one row (opcodes 2, 3, 4), float32 big-endian."""
-    r = [float(x) for x in row]
-    if len(r) != 6:
-        raise ValueError(f"a matrix row has six values, got {len(r)}")
-    return _FLOAT_PAIR.pack(r[0], r[1]), _FLOAT_PAIR.pack(r[2], r[3]), _FLOAT_PAIR.pack(r[4], r[5])
-
-
-def decode_matrix_row(frames: Sequence[bytes]) -> np.ndarray:
-    """One matrix row (6,) from its three responses in opcode order 2, 3, 4.
-
-    Raises:
-        ValueError: not three 8-byte frames, or a value is not finite.
-    """
-    if len(frames) != 3 or any(len(f) != _FLOAT_PAIR.size for f in frames):
-        raise ValueError("a matrix row is three 8-byte responses")
-    row = np.array([v for f in frames for v in _FLOAT_PAIR.unpack(bytes(f))], dtype=float)
-    if not np.all(np.isfinite(row)):
-        raise ValueError(f"matrix row has non-finite values: {row}")
-    return row
-
-
-def encode_counts_per_unit(counts_per_force: int, counts_per_torque: int) -> bytes:
-    return _COUNTS.pack(counts_per_force, counts_per_torque)
-
-
-def decode_counts_per_unit(data: bytes) -> tuple[int, int]:
-    """``(counts per force unit, counts per torque unit)``.
-
-    Raises:
-        ValueError: not 8 bytes, or a count is zero.
-    """
-    if len(data) != _COUNTS.size:
-        raise ValueError(f"counts per unit is {_COUNTS.size} bytes, got {len(data)}")
-    cpf, cpt = _COUNTS.unpack(bytes(data))
-    if cpf == 0 or cpt == 0:
-        raise ValueError(f"counts per unit must be > 0, got {cpf}, {cpt}")
-    return cpf, cpt
-
-
-def encode_serial(serial: str) -> bytes:
-    raw = serial.encode("ascii")
-    if len(raw) > 8:
-        raise ValueError(f"serial number is at most 8 ASCII characters, got {serial!r}")
-    return raw.ljust(8, b"\x00")
-
-
-def decode_serial(data: bytes) -> str:
-    """The serial number: 8 ASCII bytes, NUL padded.
-
-    Raises:
-        ValueError: not 8 bytes, or not ASCII.
-    """
-    if len(data) != 8:
-        raise ValueError(f"serial number is 8 bytes, got {len(data)}")
-    return bytes(data).split(b"\x00", 1)[0].decode("ascii").strip()
-
-
-def encode_unit_codes(force_code: int, torque_code: int) -> bytes:
-    return bytes([force_code, torque_code])
-
-
-def decode_unit_codes(data: bytes) -> tuple[int, int]:
-    """``(force unit code, torque unit code)``.
-
-    Raises:
-        ValueError: not 2 bytes, or a code unknown to :data:`FORCE_UNITS`/:data:`TORQUE_UNITS`.
-    """
-    if len(data) != 2:
-        raise ValueError(f"unit codes are 2 bytes, got {len(data)}")
-    force, torque = data[0], data[1]
-    if force not in FORCE_UNITS or torque not in TORQUE_UNITS:
-        raise ValueError(f"unknown unit codes force={force} torque={torque}")
-    return force, torque
-
-
-def status_errors(status: int) -> list[str]:
-    """Names of the bits set in a status word (unknown bits are named by number)."""
-    return [STATUS_BITS.get(bit, f"reserved bit {bit}") for bit in range(16)
-            if status & (1 << bit)]
-
-
-def is_saturated(gauges: Sequence[int], status: int = 0) -> bool:
-    """A gauge is at a rail of its 16-bit range, or the (ASSUMED) saturation bit is set."""
-    return bool(status & STATUS_GAUGE_SATURATION) or any(
-        g <= GAUGE_MIN or g >= GAUGE_MAX for g in gauges)
-
-
-def gauges_to_wrench(gauges: Sequence[float], matrix: np.ndarray, cpf: float, cpt: float,
-                     bias: Sequence[float] | None = None) -> np.ndarray:
-    """The wrench ``[fx fy fz tx ty tz]`` in the sensor frame from six gauge readings.
-
-    ``matrix`` (6, 6) maps gauge counts to F/T counts; ``cpf``/``cpt`` are F/T counts per
-    force/torque unit, so the result is in those units (per N and per N m: N and N m).
-    ``bias`` (gauge counts) is subtracted first.
-    """
-    g = np.asarray(gauges, dtype=float)
-    if bias is not None:
-        g = g - np.asarray(bias, dtype=float)
-    scale = np.array([cpf, cpf, cpf, cpt, cpt, cpt], dtype=float)
-    return (np.asarray(matrix, dtype=float) @ g) / scale
 
 
 # -- driver ------------------------------------------------------------------------------------

@@ -1,68 +1,5 @@
-"""MIT mini-cheetah CAN protocol (T-Motor AK-series / CubeMars actuators): codec and drive driver.
-
-The protocol (Ben Katz's mini-cheetah motor controller firmware, adopted by T-Motor/CubeMars as
-"MIT mode"; CubeMars *AK Series Actuator Driver Manual* V1.0.8, sec. 5.3):
-
-Standard 11-bit frames at 1 Mbit/s. The host sends 8-byte frames on the motor's CAN id.
-
-Special frames (8 bytes)::
-
-    FF FF FF FF FF FF FF FC   enter motor mode (torque enabled)
-    FF FF FF FF FF FF FF FD   exit motor mode (torque off)
-    FF FF FF FF FF FF FF FE   set the present position as zero
-
-Command (8 bytes, big-endian bit fields, 64 bits)::
-
-    byte  0        1        2         3                4         5         6               7
-          p[15:8]  p[7:0]   v[11:4]   v[3:0]|kp[11:8]  kp[7:0]   kd[11:4]  kd[3:0]|t[11:8]  t[7:0]
-
-``p`` position (16 bit), ``v`` velocity, ``kp`` stiffness, ``kd`` damping, ``t`` feed-forward
-torque (12 bit each). The motor applies ``t + kp (p - p_meas) + kd (v - v_meas)``.
-
-Reply (6 bytes, or 8 on newer firmware), sent once for every frame the motor receives, on the
-host id (``MitDriveConfig.master_id``, 0x000 by default) with the motor's id in byte 0::
-
-    byte 0    byte 1    byte 2    byte 3    byte 4          byte 5    byte 6        byte 7
-    id        p[15:8]   p[7:0]    v[11:4]   v[3:0]|t[11:8]  t[7:0]    temperature   error code
-
-Every field is a linear map of a float over a per-model range ``[lo, hi]`` onto ``n`` bits::
-
-    u = trunc((x - lo) * (2**n - 1) / (hi - lo))      (x clipped to [lo, hi] first)
-    x = u * (hi - lo) / (2**n - 1) + lo
-
-(the firmware's ``float_to_uint``/``uint_to_float``: truncation, so a decoded value is within
-one step ``(hi - lo) / (2**n - 1)`` below the sent one; zero torque is sent as 0x7FF, i.e.
--0.0044 N m on an AK80-9). Positions are +-P_MAX, velocities +-V_MAX, torques +-T_MAX,
-``kp`` 0..KP_MAX, ``kd`` 0..KD_MAX.
-
-All quantities of the codec are at the actuator's output shaft (after its internal gearbox):
-rad, rad/s, N m. :class:`MitDrive` converts to the joint through an extra external reduction
-``gear_ratio``, a ``direction`` and a ``zero_offset``::
-
-    q_joint   = zero_offset + direction * p_motor / gear_ratio          (rad)
-    v_joint   = direction * v_motor / gear_ratio                        (rad/s)
-    tau_joint = direction * gear_ratio * tau_motor                      (N m, lossless gear)
-
-Details that are not in the sources, or differ between them, and what this module assumes (each
-is defined once, below):
-
-- The reply's position wraps around at +-P_MAX (the 16-bit field covers one span
-  ``2 P_MAX``); :class:`MitDrive` unwraps it by assuming the motor moves less than ``P_MAX``
-  between two replies (``_unwrap``).
-- Byte 6 of an 8-byte reply is the temperature in whole degrees Celsius, unsigned, no offset
-  (``decode_temperature``); byte 7 an error code with the meanings of :data:`ERROR_CODES`.
-- Watchdog. The protocol has no heartbeat and no object to configure a communication timeout
-  over CAN, so the HAL can neither set nor verify one: a killed or hung host leaves the motor
-  applying its last command unless the motor's own firmware stops it. Firmwares that have a
-  "CAN timeout" setting (ASSUMED for Ben Katz's firmware and its derivatives: a timeout set in
-  the motor's serial set-up menu, 0 = off; check your motor) must have it set on the motor
-  itself, to about the CiA 402 drives' heartbeat consumer time; the emulator models it
-  (``MitMotorEmulator(can_timeout_s=...)``). Every orderly exit of the HAL still commands zero
-  torque, then EXIT, and checks the reply.
-- The motor answers every frame addressed to it, EXIT included (Katz firmware), so
-  :meth:`MitDrive.configure` probes with EXIT, which is also the safe state to start from. A
-  command received outside motor mode is answered but not applied, so a zero-torque command
-  reads the state of a disabled motor.
+"""The MIT-protocol motor driver behind the CAN HAL's drive contract
+(:class:`common.can.device.CyclicDrive`); the protocol is described in the package docstring.
 """
 
 from __future__ import annotations
@@ -75,244 +12,29 @@ from dataclasses import dataclass
 import can
 
 from common.can.device import CyclicDrive
-from common.can.errors import DeviceAbsentError, DeviceProtocolError
+from common.can.errors import DeviceAbsentError
+from common.can.mit.codec import (
+    MitReply,
+    pack_command,
+    unpack_command,
+    unpack_reply,
+)
+from common.can.mit.objects import (
+    ENTER_MOTOR_MODE,
+    ERROR_CODES,
+    EXIT_MOTOR_MODE,
+    MODEL_LIMITS,
+    SET_ZERO,
+)
 
 logger = logging.getLogger(__name__)
 
 __all__ = [
-    "DeviceAbsentError",
-    "DeviceProtocolError",
-    "MitLimits",
-    "MODEL_LIMITS",
-    "ENTER_MOTOR_MODE",
-    "EXIT_MOTOR_MODE",
-    "SET_ZERO",
-    "ERROR_CODES",
-    "MitCommand",
-    "MitReply",
-    "float_to_uint",
-    "uint_to_float",
-    "pack_command",
-    "unpack_command",
-    "pack_reply",
-    "unpack_reply",
-    "decode_temperature",
-    "MitDriveConfig",
     "DriveReading",
     "MitCounters",
     "MitDrive",
+    "MitDriveConfig",
 ]
-
-
-# DeviceAbsentError and DeviceProtocolError: common.can.errors, shared by every device
-# protocol (re-exported here).
-
-
-# -- model limits ----------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class MitLimits:
-    """Ranges of the MIT fields for one motor model (at the actuator output shaft)."""
-
-    p_max: float  # position range +-p_max (rad)
-    v_max: float  # velocity range +-v_max (rad/s)
-    t_max: float  # torque range +-t_max (N m)
-    kp_max: float = 500.0  # stiffness range 0..kp_max (N m/rad)
-    kd_max: float = 5.0  # damping range 0..kd_max (N m s/rad)
-
-    def __post_init__(self):
-        for name in ("p_max", "v_max", "t_max", "kp_max", "kd_max"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value > 0):
-                raise ValueError(f"MitLimits.{name} must be finite and > 0, got {value!r}")
-
-
-#: Per-model limits of the MIT fields: CubeMars *AK Series Actuator Driver Manual* V1.0.8,
-#: sec. 5.3 (MIT mode table: position +-12.5 rad for all; Kp 0..500, Kd 0..5), the same values
-#: as the neurobionics TMotorCANControl parameter table. They are the *encoding* ranges the
-#: firmware uses, not the motor's continuous ratings; AK60-6 is +-45 rad/s in the manual
-#: (TMotorCANControl has +-50).
-MODEL_LIMITS: dict[str, MitLimits] = {
-    "AK10-9": MitLimits(p_max=12.5, v_max=50.0, t_max=65.0),
-    "AK60-6": MitLimits(p_max=12.5, v_max=45.0, t_max=15.0),
-    "AK70-10": MitLimits(p_max=12.5, v_max=50.0, t_max=25.0),
-    "AK80-6": MitLimits(p_max=12.5, v_max=76.0, t_max=12.0),
-    "AK80-9": MitLimits(p_max=12.5, v_max=50.0, t_max=18.0),
-    "AK80-64": MitLimits(p_max=12.5, v_max=8.0, t_max=144.0),
-}
-
-# -- special frames and error codes ------------------------------------------------------------
-
-ENTER_MOTOR_MODE = bytes([0xFF] * 7 + [0xFC])
-EXIT_MOTOR_MODE = bytes([0xFF] * 7 + [0xFD])
-SET_ZERO = bytes([0xFF] * 7 + [0xFE])
-SPECIAL_FRAMES = (ENTER_MOTOR_MODE, EXIT_MOTOR_MODE, SET_ZERO)
-
-#: Byte 7 of an 8-byte reply (T-Motor / CubeMars MIT-mode firmware; TMotorCANControl's table).
-ERROR_CODES: dict[int, str] = {
-    0: "no error",
-    1: "over-temperature",
-    2: "over-current",
-    3: "over-voltage",
-    4: "under-voltage",
-    5: "encoder fault",
-    6: "phase current unbalance (hardware may be damaged)",
-}
-
-POSITION_BITS = 16
-FIELD_BITS = 12
-REPLY_LENGTHS = (6, 8)
-
-# -- codec -------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class MitCommand:
-    """A decoded command (actuator output shaft): rad, rad/s, N m/rad, N m s/rad, N m."""
-
-    position: float
-    velocity: float
-    kp: float
-    kd: float
-    torque: float
-
-
-@dataclass(frozen=True)
-class MitReply:
-    """A decoded reply (actuator output shaft).
-
-    ``temperature`` (deg C) and ``error_code`` are None for a 6-byte reply (older firmware).
-    ``position`` is wrapped into [-p_max, p_max].
-    """
-
-    motor_id: int
-    position: float  # rad
-    velocity: float  # rad/s
-    torque: float  # N m (the firmware's torque estimate from the q-axis current)
-    temperature: float | None = None  # deg C
-    error_code: int | None = None
-
-
-def float_to_uint(x: float, lo: float, hi: float, bits: int) -> int:
-    """``x`` clipped to [lo, hi], mapped onto 0 .. 2**bits - 1 by truncation (module docstring).
-
-    Raises:
-        ValueError: ``x`` is NaN or infinite.
-    """
-    if not math.isfinite(x):
-        raise ValueError(f"cannot encode a non-finite value {x!r}")
-    top = (1 << bits) - 1
-    if x >= hi:
-        return top
-    if x <= lo:
-        return 0
-    return min(top, max(0, int((x - lo) * top / (hi - lo))))
-
-
-def uint_to_float(u: int, lo: float, hi: float, bits: int) -> float:
-    """Inverse map of :func:`float_to_uint` (exact at both ends)."""
-    return u * (hi - lo) / ((1 << bits) - 1) + lo
-
-
-def pack_command(p: float, v: float, kp: float, kd: float, t: float, limits: MitLimits) -> bytes:
-    """Encode a command; every value is clipped to its range first (module docstring).
-
-    Raises:
-        ValueError: a value is NaN or infinite.
-    """
-    for name, value in (("p", p), ("v", v), ("kp", kp), ("kd", kd), ("t", t)):
-        if not math.isfinite(value):
-            raise ValueError(f"MIT command field {name} must be finite, got {value!r}")
-    p_u = float_to_uint(p, -limits.p_max, limits.p_max, POSITION_BITS)
-    v_u = float_to_uint(v, -limits.v_max, limits.v_max, FIELD_BITS)
-    kp_u = float_to_uint(kp, 0.0, limits.kp_max, FIELD_BITS)
-    kd_u = float_to_uint(kd, 0.0, limits.kd_max, FIELD_BITS)
-    t_u = float_to_uint(t, -limits.t_max, limits.t_max, FIELD_BITS)
-    word = (p_u << 48) | (v_u << 36) | (kp_u << 24) | (kd_u << 12) | t_u
-    return word.to_bytes(8, "big")
-
-
-def unpack_command(data: bytes, limits: MitLimits) -> MitCommand:
-    """Decode an 8-byte command (what the motor does with it; the emulator's side).
-
-    Raises:
-        ValueError: not 8 bytes, or one of the special frames.
-    """
-    data = bytes(data)
-    if len(data) != 8:
-        raise ValueError(f"an MIT command is 8 bytes, got {len(data)}")
-    if data in SPECIAL_FRAMES:
-        raise ValueError(f"{data.hex(' ')} is a special frame, not a command")
-    word = int.from_bytes(data, "big")
-    mask = (1 << FIELD_BITS) - 1
-    return MitCommand(
-        position=uint_to_float(word >> 48, -limits.p_max, limits.p_max, POSITION_BITS),
-        velocity=uint_to_float((word >> 36) & mask, -limits.v_max, limits.v_max, FIELD_BITS),
-        kp=uint_to_float((word >> 24) & mask, 0.0, limits.kp_max, FIELD_BITS),
-        kd=uint_to_float((word >> 12) & mask, 0.0, limits.kd_max, FIELD_BITS),
-        torque=uint_to_float(word & mask, -limits.t_max, limits.t_max, FIELD_BITS),
-    )
-
-
-def decode_temperature(byte: int) -> float:
-    """Temperature of reply byte 6, deg C: ASSUMED unsigned whole degrees without offset."""
-    return float(byte)
-
-
-def encode_temperature(temperature_C: float) -> int:
-    """Inverse of :func:`decode_temperature`, clipped to one byte."""
-    return int(min(255, max(0, round(temperature_C))))
-
-
-def pack_reply(reply: MitReply, limits: MitLimits) -> bytes:
-    """Encode a reply: 6 bytes, or 8 when ``temperature`` and ``error_code`` are given.
-
-    The position is wrapped into [-p_max, p_max) first, as the firmware reports it; velocity
-    and torque are clipped.
-    """
-    if not 0 <= reply.motor_id <= 0xFF:
-        raise ValueError(f"motor id must fit in one byte, got {reply.motor_id}")
-    span = 2.0 * limits.p_max
-    position = (reply.position + limits.p_max) % span - limits.p_max
-    p_u = float_to_uint(position, -limits.p_max, limits.p_max, POSITION_BITS)
-    v_u = float_to_uint(reply.velocity, -limits.v_max, limits.v_max, FIELD_BITS)
-    t_u = float_to_uint(reply.torque, -limits.t_max, limits.t_max, FIELD_BITS)
-    word = (reply.motor_id << 40) | (p_u << 24) | (v_u << 12) | t_u
-    data = word.to_bytes(6, "big")
-    if reply.temperature is None and reply.error_code is None:
-        return data
-    temperature = encode_temperature(reply.temperature if reply.temperature is not None else 0)
-    error = reply.error_code or 0
-    if not 0 <= error <= 0xFF:
-        raise ValueError(f"error code must fit in one byte, got {error}")
-    return data + bytes([temperature, error])
-
-
-def unpack_reply(data: bytes, limits: MitLimits) -> MitReply:
-    """Decode a 6- or 8-byte reply (module docstring).
-
-    Raises:
-        ValueError: the length is neither 6 nor 8.
-    """
-    data = bytes(data)
-    if len(data) not in REPLY_LENGTHS:
-        raise ValueError(f"an MIT reply is 6 or 8 bytes, got {len(data)}")
-    word = int.from_bytes(data[:6], "big")
-    mask = (1 << FIELD_BITS) - 1
-    temperature = error = None
-    if len(data) == 8:
-        temperature = decode_temperature(data[6])
-        error = data[7]
-    return MitReply(
-        motor_id=word >> 40,
-        position=uint_to_float((word >> 24) & 0xFFFF, -limits.p_max, limits.p_max,
-                               POSITION_BITS),
-        velocity=uint_to_float((word >> 12) & mask, -limits.v_max, limits.v_max, FIELD_BITS),
-        torque=uint_to_float(word & mask, -limits.t_max, limits.t_max, FIELD_BITS),
-        temperature=temperature,
-        error_code=error,
-    )
 
 
 # -- driver ------------------------------------------------------------------------------------
@@ -633,4 +355,3 @@ def _unwrap(previous: float | None, position: float, offset: float, p_max: float
     if jump < -p_max:
         return offset + 2.0 * p_max
     return offset
-
