@@ -16,7 +16,8 @@ import typing
 from dataclasses import dataclass
 from pathlib import Path
 
-__all__ = ["ConfigError", "ControlConfig", "apply_overrides", "check", "read_toml"]
+__all__ = ["ConfigError", "ControlConfig", "apply_overrides", "check", "load_table", "read_toml",
+           "table_field"]
 
 
 class ConfigError(ValueError):
@@ -107,6 +108,157 @@ def apply_overrides(config, overrides: dict, prefix: str = ""):
         else:
             changes[name] = _coerce(value, annotation, key)
     return dataclasses.replace(config, **changes)
+
+
+# -- tables: a dataclass built from a TOML table (arrays of tables included) ---------------------
+def table_field(default=dataclasses.MISSING, *, check=None, fix: str = "", parse=None,
+                table_for=None):
+    """A field of a dataclass that :func:`load_table` builds from a TOML table.
+
+    ``check(value) -> bool`` refuses an impossible value; ``fix`` says what to write instead
+    (in every message about the key); ``parse(value, key) -> value`` converts the raw TOML value
+    itself (a key that is a string or a table, say) and raises :class:`ConfigError`; on a
+    ``tuple[Table, ...]`` (an array of tables) or ``dict[str, Table]`` field,
+    ``table_for(raw_table, key) -> type`` picks each entry's dataclass (e.g. by a ``protocol``
+    key). No default: the key is required."""
+    metadata = {"check": check, "fix": fix, "parse": parse, "table_for": table_for}
+    if default is dataclasses.MISSING:
+        return dataclasses.field(metadata=metadata)
+    if isinstance(default, list | dict | set) or dataclasses.is_dataclass(default):
+        return dataclasses.field(default_factory=lambda: default, metadata=metadata)
+    return dataclasses.field(default=default, metadata=metadata)
+
+
+def _table_error(key: str, problem: str, fix: str) -> ConfigError:
+    return ConfigError(f"{key}: {problem}. Fix: {fix}")
+
+
+_TYPE_NAMES = {bool: "true or false", int: "int", float: "float", str: "str"}
+_COUNT_WORDS = {2: "two", 3: "three", 4: "four", 6: "six"}
+
+
+def _table_value(value, annotation, key: str, meta: dict):
+    """A TOML value converted to ``annotation`` (module docstring of :func:`load_table`)."""
+    fix = meta.get("fix") or ""
+    origin = typing.get_origin(annotation)
+    args = typing.get_args(annotation)
+    if origin in (typing.Union, types.UnionType):
+        inner = [a for a in args if a is not type(None)]
+        if len(inner) == 1:
+            return _table_value(value, inner[0], key, meta)
+        raise ConfigError(f"{key}: cannot be read from a file (give the field a parse=)")
+    if dataclasses.is_dataclass(annotation):
+        table_for = meta.get("table_for")
+        if table_for is not None:
+            if not isinstance(value, dict):
+                raise _table_error(key, f"must be a table, got {value!r}", f"write it as [{key}]")
+            annotation = table_for(value, key)
+        return load_table(annotation, value, key)
+    if origin is tuple:
+        item_type = args[0]
+        if not isinstance(value, list):
+            raise _table_error(key, f"must be a list, got {value!r}", fix or "write [ ... ]")
+        if len(args) == 2 and args[1] is Ellipsis:
+            types_ = [item_type] * len(value)
+        else:
+            types_ = list(args)
+            if len(value) != len(types_):
+                count = _COUNT_WORDS.get(len(types_), str(len(types_)))
+                raise _table_error(key, f"must be {count} values, got {value!r}",
+                                   fix or f"give {count} values")
+        table_for = meta.get("table_for")
+        items = []
+        for i, (v, item) in enumerate(zip(value, types_, strict=True)):
+            item_key = f"{key}[{i}]"
+            if table_for is not None:
+                if not isinstance(v, dict):
+                    raise _table_error(item_key, "must be a table", f"write it as [[{key}]]")
+                items.append(load_table(table_for(v, item_key), v, item_key))
+            else:
+                items.append(_table_value(v, item, item_key, {"fix": fix}))
+        return tuple(items)
+    if origin is dict:
+        if not isinstance(value, dict):
+            raise _table_error(key, f"must be a table, got {value!r}", fix or f"write [{key}]")
+        _, value_type = args
+        table_for = meta.get("table_for")
+        out = {}
+        for name, v in value.items():
+            item_key = f"{key}.{name}"
+            if table_for is not None or dataclasses.is_dataclass(value_type):
+                cls = table_for(v, item_key) if table_for is not None else value_type
+                if not isinstance(v, dict):
+                    raise _table_error(item_key, "must be a table", f"write it as [{item_key}]")
+                out[name] = load_table(cls, v, item_key, name=name)
+            else:
+                out[name] = _table_value(v, value_type, item_key, {"fix": fix})
+        return out
+    if annotation is typing.Any:
+        return value
+    if annotation not in _TYPE_NAMES:
+        raise ConfigError(f"{key}: unsupported type {annotation}")
+    if annotation is float and isinstance(value, int) and not isinstance(value, bool):
+        value = float(value)
+    if isinstance(value, bool) != (annotation is bool) or not isinstance(value, annotation):
+        name = _TYPE_NAMES[annotation]
+        raise _table_error(key, f"must be {name}, got {value!r}", fix or f"give a {name}")
+    if isinstance(value, float) and not math.isfinite(value):
+        raise _table_error(key, f"must be finite, got {value!r}", fix or "give a finite number")
+    return value
+
+
+def load_table(cls, data, key: str = "", *, name: str | None = None):
+    """The frozen dataclass ``cls`` built from the TOML table ``data``.
+
+    Every key must be a field of ``cls`` and every field without a default must be given;
+    values are converted by the field's annotation (``bool``, ``int``, ``float``, ``str``,
+    ``X | None``, nested dataclasses as tables, ``tuple[T, ...]`` and ``tuple[T, U, V]`` as
+    arrays, ``tuple[Table, ...]`` as arrays of tables, ``dict[str, Table]`` as tables by name)
+    and checked by its :func:`table_field` ``check``. A field named ``name`` that is not in the
+    table takes the table's own name (``[buses.drives]``: ``name = "drives"``). After
+    building, ``cls.validate(key)`` runs if ``cls`` has it (checks between fields).
+
+    Raises:
+        ConfigError: naming the key (``drives[1].gear_ratio``), the value and the fix.
+    """
+    prefix = f"{key}." if key else ""
+    if not isinstance(data, dict):
+        raise _table_error(key, f"must be a table, got {data!r}", f"write it as [{key}]")
+    all_fields = [f for f in dataclasses.fields(cls) if f.init]
+    fields = {f.name: f for f in all_fields if not f.metadata.get("not_a_key")}
+    hints = typing.get_type_hints(cls)
+    unknown = [k for k in data if k not in fields]
+    if unknown:
+        known = ", ".join(sorted(fields))
+        raise _table_error(f"{prefix}{unknown[0]}", "unknown key",
+                           f"remove it or use one of: {known}")
+    values = {}
+    if name is not None and any(f.name == "name" for f in all_fields) and "name" not in fields:
+        values["name"] = name
+    for field_name, f in fields.items():
+        meta = dict(f.metadata)
+        field_key = f"{prefix}{field_name}"
+        if field_name not in data:
+            if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+                fix = meta.get("fix") or ""
+                where = f"[{key}]" if key else "the file"
+                raise _table_error(field_key, "missing", f"add {field_name} = ... to {where}"
+                                   + (f" ({fix})" if fix else ""))
+            continue
+        raw = data[field_name]
+        parse = meta.get("parse")
+        value = (parse(raw, field_key) if parse is not None
+                 else _table_value(raw, hints[field_name], field_key, meta))
+        check_value = meta.get("check")
+        if check_value is not None and not check_value(value):
+            raise _table_error(field_key, f"impossible value {raw!r}", meta.get("fix") or
+                               "see the documentation of this key")
+        values[field_name] = value
+    table = cls(**values)
+    validate = getattr(table, "validate", None)
+    if validate is not None:
+        validate(key)
+    return table
 
 
 def read_toml(path: str | Path) -> dict:

@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import tomllib
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import pytest
 
 from common.can.busload import bus_loads, frame_bits
 from common.can.hardware import HardwareConfigError, load_hardware, parse_hardware
+from common.config import table_field
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "sim" / "hardware" / "paper_2dof.toml"
@@ -38,7 +40,7 @@ def test_shipped_paper_hardware_file_is_valid():
     (lambda d: d["buses"]["drives"].update(bitrate=999), r"bitrate: impossible value 999"),
     (lambda d: d["drives"][0].update(gear_ratio="113"), r"gear_ratio: must be float"),
     (lambda d: d["drives"][0].update(protocol="ethercat"), r"protocol: impossible value"),
-    (lambda d: d["drives"][0].pop("rated_torque"), r"rated_torque: missing for a CiA 402"),
+    (lambda d: d["drives"][0].pop("rated_torque"), r"rated_torque: missing\. Fix: .*CiA 402"),
     (lambda d: d["ft_sensor"].update(bus="drives"),  # base 0x20: ids 0x200.. = RPDO1 of node 1
      r"CAN id 0x201 on bus 'drives' is also used by drives\[0\]"),
     (lambda d: d["ft_sensor"].update(base_id=0x80), r"base_id: impossible value 128"),
@@ -132,7 +134,9 @@ def test_velocity_unit_key():
                              r"\"counts/s\", \"rpm\", \"si\""):
         parse_hardware(data, "robot.toml")
     data["drives"][0].update(velocity_unit="rpm", protocol="mit", model="AK80-9")
-    with pytest.raises(HardwareConfigError, match=r"velocity_unit: not used by protocol 'mit'"):
+    del data["drives"][0]["rated_torque"], data["drives"][0]["encoder_counts"]
+    with pytest.raises(HardwareConfigError, match=r"drives\[0\]\.velocity_unit: unknown key\. "
+                                                   r"Fix: remove it"):
         parse_hardware(data, "robot.toml")
 
 
@@ -155,3 +159,47 @@ def test_one_error_of_each_kind_for_every_can_protocol():
     assert transport.ConfigError is ConfigError
     assert issubclass(HardwareConfigError, ConfigError)
     assert issubclass(transport.EndpointError, ConfigError)
+
+
+@dataclass(frozen=True, kw_only=True)
+class Wheel:
+    name: str = field(default="", metadata={"not_a_key": True})  # the table's own name
+    radius: float = table_field(check=lambda r: r > 0, fix="m, > 0")
+    spokes: int = table_field(12)
+
+
+@dataclass(frozen=True, kw_only=True)
+class Cart:
+    wheels: tuple[Wheel, ...] = table_field()
+    spare: dict[str, Wheel] = table_field({})
+
+
+def test_the_typed_loader_reads_arrays_of_tables_and_names_the_key():
+    """common.config.load_table: the project's typed loader, extended to arrays of tables
+    (tuple[Table, ...]) and tables by name (dict[str, Table]), with the key path, the value
+    and the fix in every refusal."""
+    from common.config import ConfigError, load_table
+
+    cart = load_table(Cart, {"wheels": [{"radius": 1}, {"radius": 0.5, "spokes": 6}],
+                             "spare": {"front": {"radius": 2.0}}})
+    assert cart.wheels == (Wheel(radius=1.0), Wheel(radius=0.5, spokes=6))
+    assert cart.spare["front"] == Wheel(name="front", radius=2.0)
+    for data, message in [
+        ({"wheels": [{"radius": 1}, {"radius": -1}]},
+         r"^wheels\[1\]\.radius: impossible value -1\. Fix: m, > 0$"),
+        ({"wheels": [{"radius": 1, "rim": 3}]}, r"^wheels\[0\]\.rim: unknown key\. Fix: remove it"),
+        ({"wheels": [{}]}, r"^wheels\[0\]\.radius: missing\. Fix: add radius"),
+        ({"wheels": [{"radius": "big"}]}, r"^wheels\[0\]\.radius: must be float, got 'big'"),
+        ({"wheels": {"radius": 1}}, r"^wheels: must be a list"),
+        ({}, r"^wheels: missing\. Fix: "),
+    ]:
+        with pytest.raises(ConfigError, match=message):
+            load_table(Cart, data)
+
+
+def test_an_unknown_sensor_protocol_names_the_available_ones():
+    data = paper_data()
+    data["ft_sensor"]["protocol"] = "optoforce"
+    with pytest.raises(HardwareConfigError, match=r"ft_sensor\.protocol: impossible value "
+                                                   r"'optoforce'\. Fix: one of ati-can"):
+        parse_hardware(data, "robot.toml")

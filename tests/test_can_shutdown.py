@@ -387,7 +387,7 @@ def test_dead_man_schedule():
 MIT_HW = parse_hardware({
     "buses": {"drives": {"interface": "virtual", "channel": "mit", "bitrate": 1000000}},
     "drives": [{"joint": j, "protocol": "mit", "node_id": n, "bus": "drives", "model": "AK80-9",
-                "gear_ratio": 1.0, "encoder_counts": 65536, "torque_limit": 5.0,
+                "gear_ratio": 1.0, "torque_limit": 5.0,
                 "velocity_limit": 20.0} for j, n in (("joint1", 1), ("joint2", 2))]})
 
 

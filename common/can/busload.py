@@ -7,7 +7,8 @@ bit after five equal bits in the span from SOF to the CRC (``34 + 8 n`` bits); t
 (Davis, Burns, Bril & Lukkien, "Controller Area Network (CAN) schedulability analysis", 2007)
 adds ``floor((34 + 8 n - 1) / 4)`` bits.
 
-Frames per control cycle, by device (see :mod:`common.can.hardware` for the identifiers):
+Frames per control cycle: each device's class says (``frames_per_cycle`` and, once per bus,
+``bus_frames_per_cycle``, :mod:`common.can.device`); for the built-in protocols:
 
 - a bus with at least one CiA 402 drive: one SYNC (0 bytes);
 - CiA 402 drive: RPDO1 controlword + target torque (4 bytes) out; TPDO1 statusword +
@@ -26,7 +27,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from common.can.hardware import DeadmanInput, HardwareConfig
+from common.can.hardware import HardwareConfig, device_class
 
 __all__ = ["frame_bits", "BusLoad", "bus_loads", "format_loads", "WARN", "REFUSE"]
 
@@ -62,21 +63,17 @@ class BusLoad:
 
 
 def _frames(hw: HardwareConfig, bus: str) -> list[tuple[str, int]]:
+    """The frames of one cycle on ``bus``, as its devices' classes count them: those once per
+    bus first (a SYNC), then each device's."""
+    devices = [(device_class(dev), dev) for _, dev in hw.devices() if dev.bus == bus]
     frames: list[tuple[str, int]] = []
-    drives = [d for d in hw.drives if d.bus == bus]
-    if any(d.protocol == "cia402" for d in drives):
-        frames.append(("SYNC", 0))
-    deadman = hw.leader.deadman if hw.leader is not None else None
-    for d in drives:
-        if d.protocol == "cia402":
-            frames += [(f"{d.joint} RPDO1", 4), (f"{d.joint} TPDO1", 6),
-                       (f"{d.joint} TPDO2", 6)]
-            if isinstance(deadman, DeadmanInput) and deadman.joint == d.joint:
-                frames.append((f"{d.joint} TPDO3", 4))
-        else:
-            frames += [(f"{d.joint} command", 8), (f"{d.joint} reply", 8)]
-    if hw.ft_sensor is not None and hw.ft_sensor.bus == bus:
-        frames += [("F/T request", 1), ("F/T response 1", 8), ("F/T response 2", 8)]
+    classes: list[type] = []
+    for cls, _ in devices:
+        if cls not in classes:
+            classes.append(cls)
+            frames += cls.bus_frames_per_cycle(hw)
+    for cls, dev in devices:
+        frames += cls.frames_per_cycle(dev, hw)
     return frames
 
 

@@ -1,23 +1,43 @@
-"""The contract of a cyclic CAN drive, and the registry of drive protocols.
+"""The contract of a cyclic CAN device (drive or sensor), and the registries of protocols.
 
-The CAN HAL (``common.can.hal``) runs every drive of the hardware file through
-:class:`CyclicDrive` only; it knows no protocol. A protocol is one class, named by the
-hardware file's ``[[drives]] protocol`` key and found in :data:`DRIVE_PROTOCOLS` or, for a
-third-party drive, under the ``twoport.can.drive`` entry-point group (``name =
-"package.module:Class"``).
+The CAN HAL (``common.can.hal``), the hardware file (``common.can.hardware``) and the bus load
+(``common.can.busload``) reach every device through these classes only; none of them knows a
+protocol. A protocol is one class, named by the hardware file's ``protocol`` key
+(``[[drives]]`` or ``[ft_sensor]``) and found in :data:`DRIVE_PROTOCOLS` /
+:data:`SENSOR_PROTOCOLS` or, for a third-party device, under the ``twoport.can.drive`` /
+``twoport.can.sensor`` entry-point groups (``name = "package.module:Class"``).
 
-The cycle, as the HAL drives it: ``command_frames(torque)`` gives the frames that command a
-joint torque, and ``applied_torque_joint_Nm`` says what the drive will apply of it (after its
-encoding's quantization); the HAL sends every frame through its own counted send, then (for a
-drive with ``uses_sync``) the bus's SYNC, after which it calls ``sync_sent``; every frame the
-HAL receives is offered to ``on_frame``; ``sample_ready`` says the drive has answered since
-its last command, ``reading()`` gives the sample and ``fault`` the latched fault, if any.
+What a device class says of itself before anything is opened (read by the hardware file and
+the bus load):
 
-Set-up and shut-down: ``configure(timeout_s)`` (blocking; the drive checks it is there and
+- ``Table``: the frozen dataclass of its hardware-file table, loaded by
+  :func:`common.config.load_table` (every key a field, every field used by the device);
+- ``can_ids(table, hw)``: the CAN identifiers it uses on its bus (the collision check), and
+  ``bus_ids(hw)`` the ones used once per bus by the devices of its class (the HAL's heartbeat
+  on a CiA 402 bus), each with what uses it;
+- ``frames_per_cycle(table, hw)`` and ``bus_frames_per_cycle(hw)``: ``(what, data bytes)`` of
+  the frames one control cycle puts on the bus for the device, and once per bus (a SYNC);
+- ``check_hardware(table, hw)``: checks against the rest of the file (raise
+  :class:`common.config.ConfigError` naming the key and the fix);
+- ``emulator``: ``"module:function"`` of its emulator for the simulator (see
+  ``sim.can_devices.host``), or None.
+
+The cycle of a drive, as the HAL runs it: ``command_frames(torque)`` gives the frames that
+command a joint torque, and ``applied_torque_joint_Nm`` says what the drive will apply of it
+(after its encoding's quantization); the HAL sends every frame through its own counted send,
+then once per bus the frames of ``bus_cycle_frames`` (for CiA 402: the HAL's heartbeat when
+due, and SYNC), after which it calls ``sync_sent`` on a ``uses_sync`` drive; every frame the
+HAL receives is offered to ``on_frame``; ``sample_ready`` says the device has answered since
+its last command or request, ``reading()`` gives the sample and ``fault`` the latched fault.
+A sensor's cycle: ``request_frames()``, then the same ``on_frame`` / ``sample_ready`` /
+``reading()`` / ``fault``.
+
+Set-up and shut-down: ``configure(timeout_s)`` (blocking; the device checks it is there and
 sets itself up), ``enable()`` and ``disable()`` (the frames to send now, the rest travels in
 the cyclic frames), ``is_enabled``, ``confirm_off(send, timeout_s)`` (torque off confirmed by
-the drive itself; ``send`` is the HAL's counted send), ``off_frames()`` (what to send once off,
-e.g. NMT pre-operational), ``close()``.
+the drive itself; ``send`` is the HAL's counted send), ``off_frames()`` (what to send once
+off, e.g. NMT pre-operational), ``close()``. A drive never applies torque before ``enable()``
+and commands none after ``disable()`` or a latched fault.
 """
 
 from __future__ import annotations
@@ -33,35 +53,113 @@ import can
 from common.can.errors import DeviceProtocolError
 
 if TYPE_CHECKING:
-    from common.can.hardware import DriveConfig, HardwareConfig
+    from common.can.hardware import HardwareConfig
 
-__all__ = ["CyclicDrive", "DRIVE_PROTOCOLS", "drive_protocol", "drive_protocols"]
+__all__ = ["CyclicDevice", "CyclicDrive", "CyclicSensor", "DRIVE_PROTOCOLS",
+           "SENSOR_PROTOCOLS", "drive_protocol", "drive_protocols", "sensor_protocol",
+           "sensor_protocols"]
 
 Send = Callable[[can.Message], None]
 
 
-class CyclicDrive(ABC):
-    """One joint's drive on a CAN bus, as the CAN HAL runs it (module docstring)."""
+class CyclicDevice(ABC):
+    """One device on a CAN bus, as the CAN HAL runs it once per control cycle (module
+    docstring)."""
 
-    #: True: the drive acts on its bus's SYNC (the HAL sends SYNC and its heartbeat there)
-    uses_sync: ClassVar[bool] = False
+    #: the frozen dataclass of this device's hardware-file table (with ``protocol`` and ``bus``)
+    Table: ClassVar[type]
+    #: "module:function" of this device's emulator for the simulator, or None
+    emulator: ClassVar[str | None] = None
+
+    # -- what the class says of the hardware file -------------------------------------------
+    @classmethod
+    @abstractmethod
+    def can_ids(cls, table, hw: HardwareConfig) -> set[int]:
+        """The CAN identifiers the device of ``table`` sends or listens on, on its bus."""
+
+    @classmethod
+    def bus_ids(cls, hw: HardwareConfig) -> dict[int, str]:
+        """Identifiers used once per bus that carries a device of this class, by user."""
+        return {}
 
     @classmethod
     @abstractmethod
-    def from_hardware(cls, table: DriveConfig, hw: HardwareConfig, bus: can.BusABC,
-                      network: Any, watchdog: bool) -> CyclicDrive:
-        """The drive of the hardware file's ``[[drives]]`` entry ``table`` on ``bus``
-        (``network`` is the bus's ``canopen.Network``, for drives that speak CANopen;
-        ``watchdog``: arm the drive's heartbeat consumer)."""
+    def frames_per_cycle(cls, table, hw: HardwareConfig) -> list[tuple[str, int]]:
+        """``(what, data bytes)`` of every frame one control cycle carries for this device."""
+
+    @classmethod
+    def bus_frames_per_cycle(cls, hw: HardwareConfig) -> list[tuple[str, int]]:
+        """Frames of one cycle sent once per bus that carries a device of this class."""
+        return []
+
+    @classmethod  # noqa: B027 - an optional hook
+    def check_hardware(cls, table, hw: HardwareConfig) -> None:
+        """Checks of ``table`` against the rest of the file (none by default).
+
+        Raises:
+            common.config.ConfigError: naming the key and the fix.
+        """
+
+    @classmethod
+    @abstractmethod
+    def from_hardware(cls, table, hw: HardwareConfig, bus: can.BusABC, network: Any,
+                      watchdog: bool) -> CyclicDevice:
+        """The device of the hardware file's table ``table`` on ``bus`` (``network`` is the
+        bus's ``canopen.Network``, for devices that speak CANopen; ``watchdog``: arm the
+        device's heartbeat consumer, where it has one)."""
+
+    # -- the device -------------------------------------------------------------------------
+    @abstractmethod
+    def configure(self, timeout_s: float) -> None:
+        """Check the device answers and set it up (blocking). Raises a ``HalError``."""
+
+    @abstractmethod
+    def on_frame(self, msg: can.Message) -> bool:
+        """Take ``msg`` if it is this device's; True if it was. Never raises."""
+
+    @property
+    @abstractmethod
+    def sample_ready(self) -> bool:
+        """The device has answered since its last command or request."""
+
+    @abstractmethod
+    def reading(self):
+        """The newest sample, with ``fresh``: it arrived since the previous call."""
+
+    @property
+    @abstractmethod
+    def fault(self) -> str | None:
+        """The latched fault, naming the device, or None."""
+
+    def close(self) -> None:  # noqa: B027 - optional hook
+        """Detach from the bus (the HAL closes the buses)."""
+
+
+class CyclicSensor(CyclicDevice):
+    """A sensor the HAL asks for a sample every cycle (the F/T sensor); ``reading()`` has
+    ``wrench_sensor`` (force N, torque N m, about the sensor's origin in its axes)."""
+
+    @abstractmethod
+    def request_frames(self) -> list[can.Message]:
+        """The frames that ask for this cycle's sample (sent through the HAL's counted send)."""
+
+
+class CyclicDrive(CyclicDevice):
+    """One joint's drive on a CAN bus, as the CAN HAL runs it (module docstring)."""
+
+    #: True: the drive acts on its bus's SYNC (the HAL calls sync_sent after bus_cycle_frames)
+    uses_sync: ClassVar[bool] = False
+
+    @classmethod
+    def bus_cycle_frames(cls, hw: HardwareConfig, heartbeat: bool) -> list[can.Message]:
+        """Frames the HAL sends once per cycle on a bus with drives of this class, after
+        their command frames (``heartbeat``: the HAL's heartbeat is due this cycle)."""
+        return []
 
     @property
     @abstractmethod
     def joint(self) -> str:
         """The joint this drive moves (for messages)."""
-
-    @abstractmethod
-    def configure(self, timeout_s: float) -> None:
-        """Check the drive answers and set it up (blocking). Raises a ``HalError``."""
 
     @abstractmethod
     def enable(self) -> list[can.Message]:
@@ -89,24 +187,6 @@ class CyclicDrive(ABC):
     def sync_sent(self) -> None:  # noqa: B027 - optional hook
         """The HAL has just sent the SYNC this drive acts on (``uses_sync`` drives)."""
 
-    @abstractmethod
-    def on_frame(self, msg: can.Message) -> bool:
-        """Take ``msg`` if it is this drive's; True if it was."""
-
-    @property
-    @abstractmethod
-    def sample_ready(self) -> bool:
-        """The drive has answered since its last command."""
-
-    @abstractmethod
-    def reading(self):
-        """The newest sample (joint position, velocity, torque, ``fresh``)."""
-
-    @property
-    @abstractmethod
-    def fault(self) -> str | None:
-        """The latched fault, naming the drive, or None."""
-
     @property
     def digital_inputs_age(self) -> int | None:
         """Cycles since the drive last reported its digital inputs; None: it does not."""
@@ -121,24 +201,43 @@ class CyclicDrive(ABC):
         """Frames to send once the drive is confirmed off (none by default)."""
         return []
 
-    def close(self) -> None:  # noqa: B027 - optional hook
-        """Detach from the bus (the HAL closes the buses)."""
-
 
 #: Built-in protocols: hardware-file name -> "module:Class" (imported when a file names it).
 DRIVE_PROTOCOLS: dict[str, str] = {
     "cia402": "common.can.cia402:Cia402Drive",
     "mit": "common.can.mit:MitDrive",
 }
+SENSOR_PROTOCOLS: dict[str, str] = {
+    "ati-can": "common.can.ati:AtiFtSensor",
+}
+
+
+def _protocols(builtin: dict[str, str], group: str) -> dict[str, str]:
+    found = dict(builtin)
+    for ep in entry_points(group=group):
+        found.setdefault(ep.name, ep.value)
+    return found
+
+
+def _protocol(name: str, kind: str, protocols: dict[str, str], base: type) -> type:
+    if name not in protocols:
+        raise DeviceProtocolError(f"unknown {kind} protocol {name!r}; available: "
+                                  f"{', '.join(sorted(protocols))}")
+    module_name, _, class_name = protocols[name].partition(":")
+    try:
+        cls = getattr(importlib.import_module(module_name), class_name)
+    except (ImportError, AttributeError) as exc:
+        raise DeviceProtocolError(f"{kind} protocol {name!r} is not available: {exc}") from exc
+    if not (isinstance(cls, type) and issubclass(cls, base)):
+        raise DeviceProtocolError(f"{kind} protocol {name!r} ({protocols[name]}) is not a "
+                                  f"common.can.device.{base.__name__}")
+    return cls
 
 
 def drive_protocols() -> dict[str, str]:
     """Every drive protocol: the built-in ones and those of the ``twoport.can.drive``
     entry points (a built-in name wins)."""
-    found = dict(DRIVE_PROTOCOLS)
-    for ep in entry_points(group="twoport.can.drive"):
-        found.setdefault(ep.name, ep.value)
-    return found
+    return _protocols(DRIVE_PROTOCOLS, "twoport.can.drive")
 
 
 def drive_protocol(name: str) -> type[CyclicDrive]:
@@ -148,16 +247,19 @@ def drive_protocol(name: str) -> type[CyclicDrive]:
         DeviceProtocolError: unknown protocol, its module cannot be imported, or the class is
             not a :class:`CyclicDrive`.
     """
-    protocols = drive_protocols()
-    if name not in protocols:
-        raise DeviceProtocolError(f"unknown drive protocol {name!r}; available: "
-                                  f"{', '.join(sorted(protocols))}")
-    module_name, _, class_name = protocols[name].partition(":")
-    try:
-        cls = getattr(importlib.import_module(module_name), class_name)
-    except (ImportError, AttributeError) as exc:
-        raise DeviceProtocolError(f"drive protocol {name!r} is not available: {exc}") from exc
-    if not (isinstance(cls, type) and issubclass(cls, CyclicDrive)):
-        raise DeviceProtocolError(f"drive protocol {name!r} ({protocols[name]}) is not a "
-                                  f"common.can.device.CyclicDrive")
-    return cls
+    return _protocol(name, "drive", drive_protocols(), CyclicDrive)
+
+
+def sensor_protocols() -> dict[str, str]:
+    """Every sensor protocol: the built-in ones and those of the ``twoport.can.sensor``
+    entry points (a built-in name wins)."""
+    return _protocols(SENSOR_PROTOCOLS, "twoport.can.sensor")
+
+
+def sensor_protocol(name: str) -> type[CyclicSensor]:
+    """The class of sensor protocol ``name``.
+
+    Raises:
+        DeviceProtocolError: as :func:`drive_protocol`, for a :class:`CyclicSensor`.
+    """
+    return _protocol(name, "sensor", sensor_protocols(), CyclicSensor)

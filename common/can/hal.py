@@ -61,9 +61,8 @@ import canopen
 import numpy as np
 
 from common import model as robot_model
-from common.can import ati, cia402
 from common.can.busload import bus_loads, format_loads
-from common.can.device import drive_protocol
+from common.can.device import CyclicDrive, CyclicSensor, drive_protocol, sensor_protocol
 from common.can.hardware import (
     ALWAYS_HELD,
     HardwareConfig,
@@ -193,10 +192,12 @@ class CanSlaveHal(_HardwareFile, Hal):
         self._turning_off = False
         self.buses: dict[str, can.BusABC] = {}
         self._opened: list[can.BusABC] = []
-        self.drives: list = []
+        self.drives: list[CyclicDrive] = []
         self._drive_buses: list[can.BusABC] = []  # each drive's bus, in the order of drives
-        self.sensor: ati.AtiFtSensor | None = None
-        self._sync_buses: list[str] = []
+        self.sensor: CyclicSensor | None = None
+        self._sensor_bus: can.BusABC | None = None
+        # (bus name, drive class) of every bus with drives that act on its SYNC
+        self._sync_buses: list[tuple[str, type[CyclicDrive]]] = []
         self._misses: dict[str, int] = {}
         self.missed_replies = 0
         self.send_errors = 0
@@ -231,15 +232,16 @@ class CanSlaveHal(_HardwareFile, Hal):
                 bus = self.buses[d.bus]
                 drive = drive_protocol(d.protocol).from_hardware(
                     d, self.hw, bus, networks[d.bus], self.drive_watchdog)
-                if drive.uses_sync and d.bus not in self._sync_buses:
-                    self._sync_buses.append(d.bus)
+                if drive.uses_sync and (d.bus, type(drive)) not in self._sync_buses:
+                    self._sync_buses.append((d.bus, type(drive)))
                 drive.configure(self.configure_timeout_s)
                 self.drives.append(drive)
                 self._drive_buses.append(bus)
             if self.hw.ft_sensor is not None:
                 ft = self.hw.ft_sensor
-                self.sensor = ati.AtiFtSensor(ati.FtSensorConfig(
-                    base_id=ft.base_id, calibration_index=ft.calibration), self.buses[ft.bus])
+                self._sensor_bus = self.buses[ft.bus]
+                self.sensor = sensor_protocol(ft.protocol).from_hardware(
+                    ft, self.hw, self._sensor_bus, networks[ft.bus], self.drive_watchdog)
                 self.sensor.configure(self.configure_timeout_s)
         except (HalError, ValueError, can.CanError) as exc:
             for drive in self.drives:  # configured so far: detach them (none is enabled)
@@ -363,6 +365,8 @@ class CanSlaveHal(_HardwareFile, Hal):
         self._torque_off(pre_operational=True)
         for drive in self.drives:
             drive.close()
+        if self.sensor is not None:
+            self.sensor.close()
         self.drives, self._drive_buses, self.sensor, self._sync_buses = [], [], None, []
         self._close_buses()
 
@@ -434,7 +438,7 @@ class CanSlaveHal(_HardwareFile, Hal):
             if not drive.sample_ready:
                 return bus
         if self.sensor is not None and not self.sensor.sample_ready:
-            return self.buses[self.hw.ft_sensor.bus]
+            return self._sensor_bus
         return None
 
     def _sync_and_collect(self, timeout_s: float) -> None:
@@ -448,20 +452,20 @@ class CanSlaveHal(_HardwareFile, Hal):
                 self._dispatch(msg)
                 msg = bus.recv(0.0)
         now = time.monotonic()
-        if now - self._last_heartbeat >= self.heartbeat_period_s and self._sync_buses:
+        heartbeat = now - self._last_heartbeat >= self.heartbeat_period_s and bool(
+            self._sync_buses)
+        if heartbeat:
             self._last_heartbeat = now
-            for name in self._sync_buses:
-                self._send(self.buses[name], cia402.heartbeat_frame(
-                    self.hw.heartbeat.node_id, cia402.NmtState.OPERATIONAL))
             self.heartbeats_sent += 1
-        for name in self._sync_buses:
-            self._send(self.buses[name], cia402.sync_frame())
+        for name, drive_class in self._sync_buses:  # the heartbeat when due, and the SYNC
+            for msg in drive_class.bus_cycle_frames(self.hw, heartbeat):
+                self._send(self.buses[name], msg)
         for drive in self.drives:
             if drive.uses_sync:
                 drive.sync_sent()
         if self.sensor is not None:
             for msg in self.sensor.request_frames():
-                self._send(self.buses[self.hw.ft_sensor.bus], msg)
+                self._send(self._sensor_bus, msg)
         self._exchange(time.monotonic() + timeout_s)
 
     def _read(self, t_ns: int) -> HalReading:

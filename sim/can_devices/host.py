@@ -38,6 +38,7 @@ private network namespace).
 from __future__ import annotations
 
 import collections
+import importlib
 import logging
 import select
 import threading
@@ -46,13 +47,9 @@ import time
 import can
 import numpy as np
 
-from common.can.cia402 import PowerState
 from common.can.hal import rotation_rpy
-from common.can.hardware import DeadmanInput, DriveConfig, HardwareConfig
+from common.can.hardware import DeadmanInput, DriveConfig, HardwareConfig, device_class
 from common.recording import Recorder
-from sim.can_devices.ati.sensor import AtiSensorEmulator
-from sim.can_devices.cia402.drive import EmulatedCia402Drive
-from sim.can_devices.mit.motor import MitMotorEmulator
 from sim.plant import SlavePlant
 
 logger = logging.getLogger(__name__)
@@ -61,10 +58,19 @@ __all__ = ["CanDeviceHost", "virtual_bus_pair", "parse_deadman_schedule", "DEFAU
            "tool_wrench_as_mounted_sensor"]
 
 SYNC_ID = 0x080
-# 0x60A9 of an emulated CiA 402 drive, by the hardware file's velocity_unit: a "counts/s"
-# drive has none; an "rpm" drive the CiA default, 1 rpm; an "si" drive 0.001 rpm (a unit a
-# drive behind a gearbox may use), which the HAL must read to scale 0x606C
-EMULATED_SI_UNIT_VELOCITY = {"rpm": 0x00B4_4700, "si": 0xFDB4_4700}
+
+
+def _emulator_factory(table):
+    """The emulator factory the device's class names (``CyclicDevice.emulator``).
+
+    Raises:
+        ValueError: the device's protocol has no emulator.
+    """
+    cls = device_class(table)
+    if cls.emulator is None:
+        raise ValueError(f"protocol {table.protocol!r} has no emulator for the simulator")
+    module_name, _, function = cls.emulator.partition(":")
+    return getattr(importlib.import_module(module_name), function)
 
 
 class _TapBus(can.BusABC):
@@ -197,11 +203,12 @@ class CanDeviceHost:
         self.joint_torque = np.zeros(plant.n)
         self.steps = 0
         self._emulators: dict[str, list[tuple[_TapBus, object]]] = {n: [] for n in buses}
-        self.drives_by_joint: dict[str, EmulatedCia402Drive] = {}
+        self.drives_by_joint: dict[str, object] = {}
         self._timed: list = []  # emulators with timers (heartbeat consumer, CAN timeout)
-        self._mit_commands: dict[int, int] = {}
+        # drives of a robot without SYNC: commands each has had since the last step
+        self._commands: dict[object, int] = {}
         self._sync_buses = set()
-        self._synced_drives: list[EmulatedCia402Drive] = []
+        self._synced_drives: list = []
         self._rpdos_at_sync: list[int] = []
         # buses that had their SYNC since the last step (non-empty: a period is due)
         self._synced: set[str] = set()
@@ -209,27 +216,24 @@ class CanDeviceHost:
         for d in hw.drives:
             tap = _TapBus(buses[d.bus])
             proxy = _JointProxy(self, order[d.joint], d)
-            if d.protocol == "cia402":
-                emulator = EmulatedCia402Drive(
-                    d.node_id, tap, proxy, encoder_counts=d.encoder_counts,
-                    si_unit_velocity=EMULATED_SI_UNIT_VELOCITY.get(d.velocity_unit))
+            emulator = _emulator_factory(d)(d, hw, tap, proxy)
+            if emulator.uses_sync:
                 self._sync_buses.add(d.bus)
                 self._synced_drives.append(emulator)
-                self.drives_by_joint[d.joint] = emulator
             else:
-                emulator = MitMotorEmulator(tap, d.node_id, d.model, proxy)
-                self._mit_commands[d.node_id] = 0
+                self._commands[emulator] = 0
+            self.drives_by_joint[d.joint] = emulator
             emulator.timers_in_process = False  # run by this host once its buses are drained
             self._timed.append(emulator)
             self._emulators[d.bus].append((tap, emulator))
+        self.ft_sensor = None  # its emulator
         if hw.ft_sensor is not None:
             ft = hw.ft_sensor
             tap = _TapBus(buses[ft.bus])
-            emulator = AtiSensorEmulator(tap, ft.base_id, wrench_source=lambda: (
+            self.ft_sensor = _emulator_factory(ft)(ft, hw, tap, lambda: (
                 tool_wrench_as_mounted_sensor(plant.sensor_wrench(), ft.mounting_xyz,
                                               ft.mounting_rpy)))
-            self._emulators[hw.ft_sensor.bus].append((tap, emulator))
-        self.ft_sensor = emulator if hw.ft_sensor is not None else None  # its emulator
+            self._emulators[ft.bus].append((tap, self.ft_sensor))
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.error: BaseException | None = None
@@ -269,8 +273,7 @@ class CanDeviceHost:
         """Run the schedule and the drives' timers; the seconds until the next one is due."""
         wait = 1.0
         if self._started_at is None and self._deadman_input is not None:
-            if self.drives_by_joint[self._deadman_input.joint].power_state \
-                    is PowerState.OPERATION_ENABLED:
+            if self.drives_by_joint[self._deadman_input.joint].is_enabled:
                 self._started_at = now
                 self.set_deadman(self._deadman_schedule[0][1])
             else:
@@ -317,20 +320,21 @@ class CanDeviceHost:
             # the period is marked due before the drives reply: whoever has the replies can
             # rely on period_pending until the plant has run it
             self._synced.add(bus_name)
-            self._rpdos_at_sync = [d.counters.rpdos for d in self._synced_drives]
+            self._rpdos_at_sync = [d.commands_received for d in self._synced_drives]
             self._feed(bus_name, msg)
             return
-        if not self._sync_buses and msg.arbitration_id in self._mit_commands \
-                and msg.dlc == 8 and msg.data[:7] != b"\xff" * 7:
-            if self._mit_commands[msg.arbitration_id] >= 1:
-                self._step_plant()
-                self._record()
-                for key in self._mit_commands:
-                    self._mit_commands[key] = 0
-            self._mit_commands[msg.arbitration_id] += 1
+        if not self._sync_buses:
+            for _, emulator in self._emulators[bus_name]:
+                if emulator in self._commands and emulator.is_cyclic_command(msg):
+                    if self._commands[emulator] >= 1:
+                        self._step_plant()
+                        self._record()
+                        for key in self._commands:
+                            self._commands[key] = 0
+                    self._commands[emulator] += 1
         self._feed(bus_name, msg)
         if sync_bus and self._synced and all(
-                d.counters.rpdos > n
+                d.commands_received > n
                 for d, n in zip(self._synced_drives, self._rpdos_at_sync, strict=True)):
             self._step_plant()  # every drive has its next command: the period can run now
 

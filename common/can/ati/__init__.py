@@ -99,10 +99,12 @@ from common.can.ati.objects import (
     STATUS_BITS,
     STATUS_GAUGE_SATURATION,
     TORQUE_UNITS,
+    AtiTable,
 )
 from common.can.errors import DeviceAbsentError, DeviceProtocolError
 
 __all__ = [
+    "AtiTable",
     "DeviceAbsentError",
     "DeviceProtocolError",
     "BASE_ID_MAX",

@@ -41,7 +41,9 @@ from common.can.ati.objects import (
     OP_UNIT_CODES,
     STATUS_GAUGE_SATURATION,
     TORQUE_UNITS,
+    AtiTable,
 )
+from common.can.device import CyclicSensor
 from common.can.errors import DeviceAbsentError, DeviceProtocolError
 from common.hal import HalError
 
@@ -98,7 +100,7 @@ class AtiCounters:
         return dict(self.__dict__)
 
 
-class AtiFtSensor:
+class AtiFtSensor(CyclicSensor):
     """The ATI CAN F/T sensor on an injected bus (see the module docstring for the protocol).
 
     :meth:`configure` reads the bus itself (once, before the loop). In the loop, send
@@ -106,6 +108,27 @@ class AtiFtSensor:
     :meth:`on_frame`; :meth:`reading` is then the sample of this cycle (``fresh``) or the last
     one.
     """
+
+    Table = AtiTable
+    emulator = "sim.can_devices.ati:emulator_from_hardware"
+
+    @classmethod
+    def can_ids(cls, table: AtiTable, hw) -> set[int]:
+        """Requests and responses on ``(base_id << 4) | opcode``: 16 ids."""
+        first = frame_id(table.base_id, 0)
+        return set(range(first, first + 0x10))
+
+    @classmethod
+    def frames_per_cycle(cls, table: AtiTable, hw) -> list[tuple[str, int]]:
+        """The 1-byte strain-gauge request and its two responses."""
+        return [("F/T request", 1), ("F/T response 1", 8), ("F/T response 2", 8)]
+
+    @classmethod
+    def from_hardware(cls, table: AtiTable, hw, bus: can.BusABC, network,
+                      watchdog: bool) -> AtiFtSensor:
+        """The sensor of the hardware file's ``[ft_sensor]`` (the HAL applies the mounting)."""
+        return cls(FtSensorConfig(base_id=table.base_id, calibration_index=table.calibration),
+                   bus)
 
     def __init__(self, config: FtSensorConfig, bus: can.BusABC):
         self.config = config

@@ -5,8 +5,13 @@ the package docstring is defined here, once).
 from __future__ import annotations
 
 import struct
+from dataclasses import dataclass
+
+from common.can.hardware import FtSensorConfig as SensorTable
+from common.config import table_field
 
 __all__ = [
+    "AtiTable",
     "BASE_ID_MAX",
     "FORCE_UNITS",
     "GAUGE_MAX",
@@ -92,3 +97,13 @@ _GAUGE_B = struct.Struct(">hhh")  # g1, g3, g5
 _FLOAT_PAIR = struct.Struct(">ff")
 _COUNTS = struct.Struct(">II")
 _FIRMWARE = struct.Struct(">BBH")
+
+
+@dataclass(frozen=True, kw_only=True)
+class AtiTable(SensorTable):
+    """The ``[ft_sensor]`` table with ``protocol = "ati-can"``: the mounting and these."""
+
+    base_id: int = table_field(check=lambda b: 0 <= b <= BASE_ID_MAX, fix=(
+        "the 7-bit base id 0..0x7F (frames on base*16 .. base*16+15)"))
+    calibration: int = table_field(0, check=lambda c: 0 <= c <= 15, fix=(
+        "calibration index 0..15"))  # read from the device at start-up

@@ -157,6 +157,8 @@ from common.can.cia402.objects import (
     TPDO3,
     TPDO3_BASE,
     TRANSMISSION_SYNCHRONOUS,
+    VELOCITY_UNITS,
+    Cia402Table,
     DriveConfig,
     PdoLayout,
     cia402_object_dictionary,
@@ -174,6 +176,8 @@ from common.can.cia402.state import (
 from common.can.errors import DeviceAbsentError, DriveConfigurationError, DriveStateError
 
 __all__ = [
+    "Cia402Table",
+    "VELOCITY_UNITS",
     "DeviceAbsentError",
     "DriveConfigurationError",
     "DriveStateError",

@@ -24,24 +24,31 @@ from common.can.cia402.codec import (
     decode_tpdo3,
     emcy_text,
     encode_rpdo1,
+    heartbeat_frame,
     joint_torque_to_permille,
     max_torque_permille,
     nmt_frame,
     permille_to_joint_torque,
+    sync_frame,
     velocity_units_to_joint,
 )
 from common.can.cia402.objects import (
     DEVICE_PROFILE_402,
+    EMCY_BASE,
     EMCY_HEARTBEAT,
     MODE_CYCLIC_SYNC_TORQUE,
     NMT_ENTER_PRE_OPERATIONAL,
+    NMT_ERROR_CONTROL_BASE,
     NMT_RESET_COMMUNICATION,
     NMT_START,
     SDO_ABORT_NO_OBJECT,
     SDO_LENGTH,
+    SDO_RX_BASE,
+    SDO_TX_BASE,
     SI_UNIT_VELOCITY,
     SUPPORTED_MODE_CST_BIT,
     TRANSMISSION_SYNCHRONOUS,
+    Cia402Table,
     DriveConfig,
     cia402_object_dictionary,
     cob_ids,
@@ -57,7 +64,6 @@ from common.can.cia402.state import (
 )
 from common.can.device import CyclicDrive
 from common.can.errors import DeviceAbsentError, DriveConfigurationError, DriveStateError
-from common.can.hardware import DeadmanInput
 
 logger = logging.getLogger(__name__)
 
@@ -137,17 +143,51 @@ class Cia402Drive(CyclicDrive):
     """
 
     uses_sync = True
+    Table = Cia402Table
+    reads_digital_inputs = True  # 0x60FD into TPDO3: a leader arm's dead-man switch
+    emulator = "sim.can_devices.cia402:emulator_from_hardware"
+
+    @staticmethod
+    def _reads_deadman(table: Cia402Table, hw) -> bool:
+        deadman = hw.leader.deadman if hw.leader is not None else None
+        return getattr(deadman, "joint", None) == table.joint
 
     @classmethod
-    def from_hardware(cls, table, hw, bus: can.BusABC, network, watchdog: bool) -> Cia402Drive:
+    def can_ids(cls, table: Cia402Table, hw) -> set[int]:
+        """EMCY, SDO, heartbeat and the PDOs of :func:`pdo_layout` of node ``node_id``."""
+        n = table.node_id
+        ids = {EMCY_BASE + n, SDO_TX_BASE + n, SDO_RX_BASE + n, NMT_ERROR_CONTROL_BASE + n}
+        return ids | {pdo.cob_id(n) for pdo in pdo_layout(cls._reads_deadman(table, hw))}
+
+    @classmethod
+    def bus_ids(cls, hw) -> dict[int, str]:
+        """The HAL's heartbeat, on each bus with CiA 402 drives."""
+        return {NMT_ERROR_CONTROL_BASE + hw.heartbeat.node_id:
+                "the HAL's heartbeat ([heartbeat] node_id)"}
+
+    @classmethod
+    def frames_per_cycle(cls, table: Cia402Table, hw) -> list[tuple[str, int]]:
+        return [(f"{table.joint} {pdo.name}", pdo.length)
+                for pdo in pdo_layout(cls._reads_deadman(table, hw))]
+
+    @classmethod
+    def bus_frames_per_cycle(cls, hw) -> list[tuple[str, int]]:
+        return [("SYNC", 0)]
+
+    @classmethod
+    def bus_cycle_frames(cls, hw, heartbeat: bool) -> list[can.Message]:
+        """The HAL's heartbeat (when due), then the SYNC the drives act on."""
+        frames = [sync_frame()]
+        if heartbeat:
+            frames.insert(0, heartbeat_frame(hw.heartbeat.node_id, NmtState.OPERATIONAL))
+        return frames
+
+    @classmethod
+    def from_hardware(cls, table: Cia402Table, hw, bus: can.BusABC, network,
+                      watchdog: bool) -> Cia402Drive:
         """The drive of the hardware file's ``[[drives]]`` entry ``table`` (protocol
         ``cia402``): its units, limits, heartbeat consumer (``watchdog``) and, if the leader's
         dead-man switch is one of its inputs, TPDO3."""
-        if table.rated_torque is None:
-            raise DriveConfigurationError(f"{table.joint}: a CiA 402 drive needs rated_torque")
-        leader = hw.leader
-        deadman = leader.deadman if leader is not None else None
-        watches_deadman = isinstance(deadman, DeadmanInput) and deadman.joint == table.joint
         hb = hw.heartbeat
         config = DriveConfig(
             joint=table.joint, node_id=table.node_id, gear_ratio=table.gear_ratio,
@@ -157,7 +197,7 @@ class Cia402Drive(CyclicDrive):
             zero_offset=table.zero_offset, heartbeat_producer_id=hb.node_id,
             heartbeat_consumer_ms=hb.consumer_time_ms if watchdog else 0,
             abort_connection_option=hb.abort_connection_option,
-            digital_inputs=watches_deadman)
+            digital_inputs=cls._reads_deadman(table, hw))
         return cls(config, bus, network)
 
     @property

@@ -10,9 +10,12 @@ from dataclasses import dataclass, field
 
 from canopen.objectdictionary import ObjectDictionary, ODRecord, ODVariable, datatypes
 
-from common.can.hardware import VELOCITY_UNITS
+from common.can.hardware import DriveConfig as DriveTable
+from common.config import ConfigError, table_field
 
 __all__ = [
+    "Cia402Table",
+    "VELOCITY_UNITS",
     "ABORT_DISABLE_VOLTAGE",
     "ABORT_FAULT",
     "ABORT_QUICK_STOP",
@@ -201,6 +204,32 @@ def cob_ids(node_id: int) -> dict[str, int]:
 
 
 # -- configuration -----------------------------------------------------------------------------
+
+# the unit of velocity actual 0x606C the hardware file may name (package docstring, "Units")
+VELOCITY_UNITS = ("counts/s", "rpm", "si")
+
+
+def _refuse_torque_constant(value, key: str):
+    raise ConfigError(f"{key}: not supported. Fix: give rated_torque instead: a CiA 402 drive "
+                      "takes its target torque 0x6071 in per mille of the motor rated torque "
+                      "0x6076 (N m at the motor; from a datasheet that gives a torque constant, "
+                      "rated_torque = torque constant x rated current 0x6075)")
+
+
+@dataclass(frozen=True, kw_only=True)
+class Cia402Table(DriveTable):
+    """A ``[[drives]]`` table with ``protocol = "cia402"``: the common drive keys and these."""
+
+    # refused with the fix (a datasheet's torque constant is not the scale CiA 402 uses)
+    torque_constant: float | None = table_field(None, parse=_refuse_torque_constant)
+    rated_torque: float = table_field(check=lambda v: v > 0, fix=(
+        "a CiA 402 drive's motor rated torque 0x6076, N m at the motor, > 0"))
+    encoder_counts: int = table_field(check=lambda c: c > 0, fix=(
+        "0x6064 counts per motor revolution, > 0"))
+    velocity_unit: str = table_field("counts/s", check=lambda u: u in VELOCITY_UNITS, fix=(
+        "the unit of the drive's velocity actual 0x606C: "
+        + ", ".join(f'"{u}"' for u in VELOCITY_UNITS) + ' ("si": the unit its 0x60A9 names)'))
+
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -97,9 +97,11 @@ from common.can.mit.objects import (
     SET_ZERO,
     SPECIAL_FRAMES,
     MitLimits,
+    MitTable,
 )
 
 __all__ = [
+    "MitTable",
     "DeviceAbsentError",
     "DeviceProtocolError",
     "ENTER_MOTOR_MODE",

@@ -25,6 +25,7 @@ from common.can.mit.objects import (
     EXIT_MOTOR_MODE,
     MODEL_LIMITS,
     SET_ZERO,
+    MitTable,
 )
 
 logger = logging.getLogger(__name__)
@@ -122,8 +123,23 @@ class MitDrive(CyclicDrive):
     ``set_zero`` send one or two frames at once.
     """
 
+    Table = MitTable
+    emulator = "sim.can_devices.mit:emulator_from_hardware"
+
     @classmethod
-    def from_hardware(cls, table, hw, bus: can.BusABC, network, watchdog: bool) -> MitDrive:
+    def can_ids(cls, table: MitTable, hw) -> set[int]:
+        """Commands on the motor's id (replies come on the host id, 0x000, with the motor's id
+        in byte 0)."""
+        return {table.node_id}
+
+    @classmethod
+    def frames_per_cycle(cls, table: MitTable, hw) -> list[tuple[str, int]]:
+        """One 8-byte command, one 8-byte reply (6 on older firmware)."""
+        return [(f"{table.joint} command", 8), (f"{table.joint} reply", 8)]
+
+    @classmethod
+    def from_hardware(cls, table: MitTable, hw, bus: can.BusABC, network,
+                      watchdog: bool) -> MitDrive:
         """The motor of the hardware file's ``[[drives]]`` entry ``table`` (protocol ``mit``;
         no CANopen, no heartbeat consumer: ``network`` and ``watchdog`` are unused)."""
         return cls(MitDriveConfig(joint=table.joint, can_id=table.node_id, model=table.model,

@@ -7,7 +7,11 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from common.can.hardware import DriveConfig as DriveTable
+from common.config import table_field
+
 __all__ = [
+    "MitTable",
     "ENTER_MOTOR_MODE",
     "ERROR_CODES",
     "EXIT_MOTOR_MODE",
@@ -76,3 +80,12 @@ ERROR_CODES: dict[int, str] = {
 POSITION_BITS = 16
 FIELD_BITS = 12
 REPLY_LENGTHS = (6, 8)
+
+
+@dataclass(frozen=True, kw_only=True)
+class MitTable(DriveTable):
+    """A ``[[drives]]`` table with ``protocol = "mit"``: the common drive keys (``node_id`` is
+    the motor's CAN id) and the motor model, whose table gives the fields' ranges."""
+
+    model: str = table_field(check=lambda m: m in MODEL_LIMITS, fix=(
+        "the motor model, one of " + ", ".join(sorted(MODEL_LIMITS))))

@@ -362,6 +362,11 @@ class EmulatedCia402Drive(ThreadedEmulator):
         return self._power
 
     @property
+    def is_enabled(self) -> bool:
+        """The power stage is in OPERATION_ENABLED (torque may be applied)."""
+        return self._power is PowerState.OPERATION_ENABLED
+
+    @property
     def nmt_state(self) -> NmtState:
         return self._nmt
 
@@ -389,6 +394,17 @@ class EmulatedCia402Drive(ThreadedEmulator):
 
     def thread_name(self) -> str:
         return f"emulated-cia402-node{self.node_id}"
+
+    uses_sync = True  # the device host steps the plant at SYNC (sim.can_devices.host)
+
+    @property
+    def commands_received(self) -> int:
+        """RPDOs accepted so far (the device host runs a period once every drive has one)."""
+        return self.counters.rpdos
+
+    def is_cyclic_command(self, msg: can.Message) -> bool:
+        """A SYNC drive is stepped by SYNC, not by its commands."""
+        return False
 
     def accepts(self, can_id: int) -> bool:
         """Whether a frame with this identifier is for this drive (NMT, SYNC, its SDO

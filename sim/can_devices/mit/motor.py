@@ -149,6 +149,19 @@ class MitMotorEmulator(ThreadedEmulator):
             return None
         return max(0.0, self._last_frame_at + self.can_timeout_s - self._clock())
 
+    @property
+    def is_enabled(self) -> bool:
+        """In motor mode (torque may be applied)."""
+        return self.motor_mode
+
+    uses_sync = False  # the device host steps the plant on its commands (sim.can_devices.host)
+
+    def is_cyclic_command(self, msg: can.Message) -> bool:
+        """``msg`` is a command frame to this motor (8 bytes, not a special frame): the HAL
+        sends one per cycle, so the device host runs a period on them."""
+        return (msg.arbitration_id == self.can_id and msg.dlc == 8
+                and bytes(msg.data[:7]) != b"\xff" * 7)
+
     def process(self, timeout: float = 0.0) -> int:
         handled = super().process(timeout)
         if self.timers_in_process:
