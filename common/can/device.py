@@ -206,6 +206,7 @@ class CyclicDrive(CyclicDevice):
 DRIVE_PROTOCOLS: dict[str, str] = {
     "cia402": "common.can.cia402:Cia402Drive",
     "mit": "common.can.mit:MitDrive",
+    "damiao": "common.can.damiao:DamiaoDrive",
 }
 SENSOR_PROTOCOLS: dict[str, str] = {
     "ati-can": "common.can.ati:AtiFtSensor",

@@ -1,0 +1,371 @@
+"""The Damiao MIT-mode motor driver behind the CAN HAL's drive contract
+(:class:`common.can.device.CyclicDrive`); the protocol is in the package docstring.
+
+Safety: the driver never enables on its own (only :meth:`DamiaoDrive.enable` returns the
+enable frame); it commands zero torque unless enabling was asked for, the motor reports
+ENABLED and no fault is latched; a fault state in the feedback, an over-temperature, an
+over-speed or the motor leaving ENABLED on its own latch a fault (cleared only by
+:meth:`DamiaoDrive.clear_error`, which also disables); frames from another id or of another
+length are refused (counted, never decoded).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass
+from enum import Enum
+
+import can
+
+from common.can.damiao.codec import Command, pack_command, unpack_command, unpack_feedback
+from common.can.damiao.objects import (
+    CLEAR_ERROR,
+    DISABLE,
+    ENABLE,
+    FRAME_LENGTH,
+    MODEL_LIMITS,
+    SAVE_ZERO,
+    DamiaoTable,
+)
+from common.can.damiao.state import MotorState
+from common.can.device import CyclicDrive
+from common.can.errors import DeviceAbsentError, DriveConfigurationError, DriveStateError
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["DamiaoConfig", "DamiaoCounters", "DamiaoDrive", "DamiaoReading"]
+
+
+@dataclass(frozen=True)
+class DamiaoConfig:
+    """One Damiao motor driving one joint. Checked in ``__post_init__``, never mutated.
+
+    Raises:
+        ValueError: a field out of range (the message names it).
+    """
+
+    joint: str  # joint name in the robot model
+    can_id: int  # the motor's CAN_ID: commands go there
+    master_id: int  # the motor's Master ID: its feedback comes there
+    model: str  # key of MODEL_LIMITS
+    gear_ratio: float = 1.0  # external reduction, motor output turns per joint turn (> 0)
+    direction: int = 1  # +1 or -1: joint motion per positive motor motion
+    zero_offset: float = 0.0  # joint angle when the motor reads 0 (rad)
+    torque_limit: float = 1.0  # joint torque limit (N m): commands are clipped to it
+    velocity_limit: float = 10.0  # joint speed beyond which the drive is a fault (rad/s)
+    max_temperature_C: float = 80.0  # MOS or rotor temperature beyond which: fault
+
+    def __post_init__(self) -> None:
+        who = f"Damiao joint {self.joint!r}"
+        if self.model not in MODEL_LIMITS:
+            raise ValueError(f"{who}: unknown model {self.model!r}; known: "
+                             f"{', '.join(MODEL_LIMITS)}")
+        if not 1 <= self.can_id <= 0x7FF or not 1 <= self.master_id <= 0x7FF \
+                or self.master_id == self.can_id:
+            raise ValueError(f"{who}: can_id and master_id must be distinct 11-bit ids, not 0 "
+                             f"(got 0x{self.can_id:X}, 0x{self.master_id:X})")
+        if self.direction not in (1, -1):
+            raise ValueError(f"{who}: direction must be +1 or -1")
+        for name in ("gear_ratio", "torque_limit", "velocity_limit", "max_temperature_C"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{who}: {name} must be finite and > 0, got {value!r}")
+        if not math.isfinite(self.zero_offset):
+            raise ValueError(f"{who}: zero_offset must be finite")
+
+    @property
+    def name(self) -> str:
+        return f"Damiao {self.model} can_id=0x{self.can_id:02X} ({self.joint})"
+
+
+@dataclass(frozen=True)
+class DamiaoReading:
+    """The newest feedback, at the joint (NaN before the first)."""
+
+    position_rad: float
+    velocity_rad_s: float
+    torque_Nm: float
+    mos_temperature_C: float
+    rotor_temperature_C: float
+    state: MotorState | None  # None before the first feedback
+    fresh: bool  # a feedback arrived since the last frame sent to the motor
+
+
+@dataclass
+class DamiaoCounters:
+    feedback: int = 0  # valid feedback frames
+    refused: int = 0  # frames on the master id for this motor, of the wrong length
+    clipped: int = 0  # torque commands clipped to the joint limit
+    rejected: int = 0  # non-finite torque commands (nothing built)
+
+
+class _Goal(Enum):
+    DISABLED = "disabled"
+    ENABLED = "enabled"
+
+
+class DamiaoDrive(CyclicDrive):
+    """One Damiao motor in MIT mode, torque only, on an injected bus (module docstring).
+
+    ``configure`` probes with DISABLE (the safe state to start from) and reads the bus itself;
+    every other frame is returned to the caller (the HAL's counted send).
+    """
+
+    Table = DamiaoTable
+    emulator = "sim.can_devices.damiao:emulator_from_hardware"
+
+    # -- what the class says of the hardware file -----------------------------------------------
+    @classmethod
+    def can_ids(cls, table: DamiaoTable, hw) -> set[int]:
+        """Commands on the CAN_ID, feedback on the Master ID."""
+        return {table.node_id, table.master_id}
+
+    @classmethod
+    def frames_per_cycle(cls, table: DamiaoTable, hw) -> list[tuple[str, int]]:
+        return [(f"{table.joint} command", FRAME_LENGTH), (f"{table.joint} feedback",
+                                                           FRAME_LENGTH)]
+
+    @classmethod
+    def from_hardware(cls, table: DamiaoTable, hw, bus: can.BusABC, network,
+                      watchdog: bool) -> DamiaoDrive:
+        """The motor of a ``[[drives]]`` table with ``protocol = "damiao"`` (no CANopen and
+        no watchdog to arm: the motor's CAN timeout is its own, package docstring)."""
+        return cls(DamiaoConfig(joint=table.joint, can_id=table.node_id,
+                                master_id=table.master_id, model=table.model,
+                                gear_ratio=table.gear_ratio, direction=table.direction,
+                                zero_offset=table.zero_offset,
+                                torque_limit=table.torque_limit,
+                                velocity_limit=table.velocity_limit,
+                                max_temperature_C=table.max_temperature_C), bus)
+
+    def __init__(self, config: DamiaoConfig, bus: can.BusABC):
+        self.config = config
+        self.bus = bus
+        self.limits = MODEL_LIMITS[config.model]
+        self.counters = DamiaoCounters()
+        self._torque_limit = min(config.torque_limit, self.limits.t_max * config.gear_ratio)
+        self._zero_command = pack_command(Command(0.0, 0.0, 0.0, 0.0, 0.0), self.limits)
+        self._reset()
+
+    def _reset(self) -> None:
+        self._goal = _Goal.DISABLED
+        self._configured = False
+        self._state: MotorState | None = None
+        self._raw_position: float | None = None
+        self._turns = 0.0  # added to the wrapped position (multiples of 2 p_max)
+        self._velocity = math.nan
+        self._torque = math.nan
+        self._mos_C = math.nan
+        self._rotor_C = math.nan
+        self._fresh = False
+        self._enabled_reached = False
+        self._latched: str | None = None
+        self._applied = 0.0
+
+    def __repr__(self) -> str:
+        return self.config.name
+
+    @property
+    def joint(self) -> str:
+        return self.config.joint
+
+    # -- set-up ----------------------------------------------------------------------------------
+    def configure(self, timeout_s: float = 0.5) -> None:
+        """Send DISABLE and wait for the motor's feedback.
+
+        Raises:
+            DeviceAbsentError: no feedback within ``timeout_s``.
+            DriveConfigurationError: the motor reports a fault state (named; clear its cause,
+                then :meth:`clear_error`).
+        """
+        self._reset()
+        self.bus.send(self._frame(DISABLE))
+        deadline = time.monotonic() + timeout_s
+        while True:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise DeviceAbsentError(
+                    f"{self.config.name}: no feedback on master id 0x{self.config.master_id:X} "
+                    f"within {timeout_s:g} s: check power, wiring, termination, bitrate, the "
+                    "motor's CAN_ID and Master ID, and that it is in MIT mode")
+            msg = self.bus.recv(timeout=remaining)
+            if msg is not None and self.on_frame(msg) and self._fresh:
+                break
+        if self._state is not None and self._state.is_fault:
+            raise DriveConfigurationError(
+                f"{self.config.name}: reports {self._state.name} at start-up; remove the cause "
+                "and clear the error (FB frame) before use")
+        self._latched = None
+        self._configured = True
+        logger.info("%s: answered, %s", self.config.name, self._state.name)
+
+    # -- power -----------------------------------------------------------------------------------
+    def enable(self) -> list[can.Message]:
+        """The ENABLE frame (torque follows the commands from then on).
+
+        Raises:
+            DriveStateError: not configured, or a fault is latched.
+        """
+        if not self._configured:
+            raise DriveStateError(f"{self.config.name}: enable before configure()")
+        if self.fault is not None:
+            raise DriveStateError(f"{self.config.name}: cannot enable with a fault latched "
+                                  f"({self.fault}); clear_error() first")
+        self._goal = _Goal.ENABLED
+        self._enabled_reached = False
+        return [self._frame(ENABLE)]
+
+    def disable(self) -> list[can.Message]:
+        """A zero-torque command, then DISABLE."""
+        self._goal = _Goal.DISABLED
+        self._enabled_reached = False
+        self._applied = 0.0
+        return [self._frame(self._zero_command), self._frame(DISABLE)]
+
+    def clear_error(self) -> list[can.Message]:
+        """The CLEAR_ERROR frame, then DISABLE; the latched fault is cleared (an operator's
+        deliberate act, never the driver's)."""
+        self._latched = None
+        self._goal = _Goal.DISABLED
+        return [self._frame(CLEAR_ERROR), self._frame(DISABLE)]
+
+    def save_zero(self) -> list[can.Message]:
+        """The SAVE_ZERO frame: the present position becomes the motor's zero."""
+        self._raw_position, self._turns = None, 0.0
+        return [self._frame(SAVE_ZERO)]
+
+    @property
+    def is_enabled(self) -> bool:
+        return (self._goal is _Goal.ENABLED and self._state is MotorState.ENABLED
+                and self.fault is None)
+
+    # -- the cycle -------------------------------------------------------------------------------
+    def command_frames(self, torque_joint_Nm: float) -> list[can.Message]:
+        """The MIT command for ``torque_joint_Nm`` (clipped to the joint limit); zero torque
+        unless :attr:`is_enabled`.
+
+        Raises:
+            ValueError: non-finite torque (nothing is built).
+        """
+        tau = float(torque_joint_Nm)
+        if not math.isfinite(tau):
+            self.counters.rejected += 1
+            raise ValueError(f"{self.config.name}: torque must be finite, got {tau!r}")
+        if not self.is_enabled:
+            self._applied = 0.0
+            return [self._frame(self._zero_command)]
+        clipped = min(self._torque_limit, max(-self._torque_limit, tau))
+        if clipped != tau:
+            self.counters.clipped += 1
+        c = self.config
+        data = pack_command(Command(0.0, 0.0, 0.0, 0.0, c.direction * clipped / c.gear_ratio),
+                            self.limits)
+        # what the motor applies: the 12-bit torque field as it decodes it (Kp = Kd = 0)
+        self._applied = c.direction * c.gear_ratio * unpack_command(data, self.limits).torque
+        return [self._frame(data)]
+
+    @property
+    def applied_torque_joint_Nm(self) -> float:
+        return self._applied
+
+    def on_frame(self, msg: can.Message) -> bool:
+        """Take the feedback of this motor: its master id, and the CAN_ID's low nibble in D0.
+        A frame there of another length is refused and counted. Never raises."""
+        c = self.config
+        if (msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id
+                or msg.arbitration_id != c.master_id or msg.dlc < 1
+                or msg.data[0] & 0x0F != c.can_id & 0x0F):
+            return False
+        if msg.dlc != FRAME_LENGTH:
+            self.counters.refused += 1
+            return True
+        feedback = unpack_feedback(bytes(msg.data[:FRAME_LENGTH]), self.limits)
+        p_max = self.limits.p_max
+        if self._raw_position is not None:
+            jump = feedback.position - self._raw_position
+            if jump > p_max:
+                self._turns -= 2 * p_max
+            elif jump < -p_max:
+                self._turns += 2 * p_max
+        self._raw_position = feedback.position
+        self._velocity, self._torque = feedback.velocity, feedback.torque
+        self._mos_C, self._rotor_C = feedback.mos_temperature_C, feedback.rotor_temperature_C
+        self._update_state(MotorState.of(feedback.state))
+        self._fresh = True
+        self.counters.feedback += 1
+        return True
+
+    def _update_state(self, state: MotorState) -> None:
+        previous, self._state = self._state, state
+        if state is not previous:
+            logger.info("%s: %s -> %s", self.config.name,
+                        previous.name if previous else "-", state.name)
+        if state.is_fault:
+            self._latch(f"{self.config.name}: motor reports {state.name} "
+                        f"(ERR 0x{state.value & 0xF:X})" if state is not MotorState.UNKNOWN
+                        else f"{self.config.name}: motor reports an unknown state")
+        elif self._goal is _Goal.ENABLED:
+            if state is MotorState.ENABLED:
+                self._enabled_reached = True
+            elif self._enabled_reached:
+                self._latch(f"{self.config.name}: motor left ENABLED on its own (now "
+                            f"{state.name}; its CAN timeout, or a power loss)")
+        hot = max(self._mos_C, self._rotor_C)
+        if hot > self.config.max_temperature_C:
+            self._latch(f"{self.config.name}: over-temperature {hot:.0f} deg C "
+                        f"> {self.config.max_temperature_C:g} deg C")
+        speed = abs(self._velocity / self.config.gear_ratio)
+        if abs(self._velocity) >= self.limits.v_max or speed > self.config.velocity_limit:
+            self._latch(f"{self.config.name}: over-speed {speed:.2f} rad/s at the joint "
+                        f"(limit {self.config.velocity_limit:g})")
+
+    def _latch(self, reason: str) -> None:
+        if self._latched is None:
+            logger.error("%s", reason)
+            self._latched = reason
+        self._goal = _Goal.DISABLED
+        self._enabled_reached = False
+
+    @property
+    def sample_ready(self) -> bool:
+        return self._fresh
+
+    def reading(self) -> DamiaoReading:
+        c = self.config
+        position = (math.nan if self._raw_position is None else
+                    c.zero_offset + c.direction * (self._raw_position + self._turns)
+                    / c.gear_ratio)
+        return DamiaoReading(position_rad=position,
+                             velocity_rad_s=c.direction * self._velocity / c.gear_ratio,
+                             torque_Nm=c.direction * c.gear_ratio * self._torque,
+                             mos_temperature_C=self._mos_C, rotor_temperature_C=self._rotor_C,
+                             state=self._state, fresh=self._fresh)
+
+    @property
+    def fault(self) -> str | None:
+        return self._latched
+
+    def confirm_off(self, send, timeout_s: float) -> str | None:
+        """Zero torque and DISABLE through ``send``, then wait for feedback that shows the
+        motor disabled (or in a fault state, in which it is off). Someone must hand this
+        motor's frames to :meth:`on_frame` meanwhile (the HAL runs a notifier). Never raises."""
+        try:
+            for msg in self.disable():
+                send(msg)
+        except Exception as exc:  # noqa: BLE001 - the other drives must still be turned off
+            return f"{self.config.name}: sending zero torque / DISABLE failed: {exc!r}"
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if self._fresh and self._state is not None and self._state is not MotorState.ENABLED:
+                return None
+            time.sleep(0.001)
+        return (f"{self.config.name}: no feedback showing it disabled within {timeout_s:g} s "
+                f"(last state {self._state.name if self._state else 'none'})")
+
+    # -- helpers ---------------------------------------------------------------------------------
+    def _frame(self, data: bytes) -> can.Message:
+        """A frame to this motor, which answers it: the sample is not fresh until it does."""
+        self._fresh = False
+        return can.Message(arbitration_id=self.config.can_id, data=data, is_extended_id=False)
