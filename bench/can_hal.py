@@ -12,6 +12,11 @@ their time subtracted: the HAL's own read + write (its code and python-can ``vir
 network namespace this script creates; the HAL runs a 1 kHz loop and reports the fraction of
 cycles whose exchange (SYNC, all replies, commands) completed within the 1 ms period.
 
+The inline run also measures the floor: the same frames (recorded from one of its cycles)
+sent and received through python-can ``virtual`` alone, with no HAL code, in the same run;
+the ratio HAL own / floor is what issue 12's target (<= 2) reads. The machine's CPU load from
+other processes during the run (``/proc/stat`` minus this process) is printed with it.
+
 Also prints the bus load of the paper robot's hardware file, both ways.
 """
 
@@ -19,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -29,6 +35,32 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
+
+
+def _cpu_ticks() -> tuple[int, int]:
+    """(busy, total) jiffies of the whole machine, from /proc/stat."""
+    fields = [int(v) for v in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
+    return sum(fields) - fields[3] - fields[4], sum(fields)
+
+
+def _own_ticks() -> int:
+    parts = Path(f"/proc/{os.getpid()}/stat").read_text().rsplit(")", 1)[1].split()
+    return sum(int(v) for v in parts[11:15])
+
+
+class ForeignLoad:
+    """The machine's busy share over a stretch, minus this process's own (in CPUs' worth:
+    1.0 = one core busy with other work)."""
+
+    def __init__(self) -> None:
+        self.busy0, self.total0 = _cpu_ticks()
+        self.own0 = _own_ticks()
+
+    def cores(self) -> float:
+        busy, total = _cpu_ticks()
+        own = _own_ticks() - self.own0
+        span = max(1, total - self.total0)
+        return (os.cpu_count() or 1) * max(0, busy - self.busy0 - own) / span
 
 
 def in_process(cycles: int) -> dict:
@@ -46,7 +78,10 @@ def in_process(cycles: int) -> dict:
     plant = SlavePlant(model.clone(), SlaveConfig(), WallConfig(present=False), 1e-3,
                        np.random.default_rng(0))
     host = CanDeviceHost(hw, device, plant, model.joint_names).start_thread()
-    hal = CanSlaveHal(NodeConfig(), hw, buses=mine, reply_timeout_s=0.01)
+    # no drive watchdog: a stall of this shared machine must not fault the drives mid-run
+    # (the watchdog has its own tests and bench/can_sigkill.py); the heartbeat is still sent
+    hal = CanSlaveHal(NodeConfig(), hw, buses=mine, reply_timeout_s=0.01, drive_watchdog=False,
+                      miss_limit=10**9)  # misses are counted and reported, not a fault here
     hal.configure()
     hal.activate()
     times = np.empty(cycles)
@@ -107,7 +142,11 @@ def inline(cycles: int) -> dict:
             self.inner = can.Bus(interface="virtual", channel=channel)
             super().__init__(channel=channel)
 
+        record_sent = None
+
         def send(self, msg, timeout=None):
+            if self.record_sent is not None:
+                self.record_sent(msg)
             self.inner.send(msg, timeout)
             serve()
 
@@ -119,7 +158,10 @@ def inline(cycles: int) -> dict:
             super().shutdown()
 
     mine = {n: Inline(f"inline-{n}") for n in hw.buses}
-    hal = CanSlaveHal(NodeConfig(), hw, buses=mine, reply_timeout_s=0.01)
+    # no drive watchdog: a stall of this shared machine must not fault the drives mid-run
+    # (the watchdog has its own tests and bench/can_sigkill.py); the heartbeat is still sent
+    hal = CanSlaveHal(NodeConfig(), hw, buses=mine, reply_timeout_s=0.01, drive_watchdog=False,
+                      miss_limit=10**9)  # misses are counted and reported, not a fault here
     hal.configure()
     hal.activate()
     own = np.empty(cycles)
@@ -129,14 +171,69 @@ def inline(cycles: int) -> dict:
         hal.read(k)
         hal.write(k, np.array([0.2, -0.1]))
         own[k] = time.perf_counter_ns() - t0 - spent[0]
+    # one steady cycle's frames, for the floor: what the HAL sent and what it received
+    sent: list[tuple[str, can.Message]] = []
+    received: list[tuple[str, can.Message]] = []
+    for name, bus in mine.items():
+        bus.record_sent = lambda msg, name=name: sent.append((name, msg))
+        original = bus.inner.recv
+
+        def recv(timeout=None, original=original, name=name):
+            msg = original(timeout)
+            if msg is not None:
+                received.append((name, msg))
+            return msg
+
+        bus.inner.recv = recv
+    hal.read(cycles)
+    hal.write(cycles, np.array([0.2, -0.1]))
     missed = hal.missed_replies
+    for bus in mine.values():
+        bus.record_sent = None
+        del bus.inner.recv
     hal.cleanup()
     host.stop()
     for bus in [*device.values(), *mine.values()]:
         bus.shutdown()
     us = own / 1e3
+    floor_us = floor(cycles, list(hw.buses), sent, received) / 1e3
     return {"cycles": cycles, "hal_own_p50_us": float(np.median(us)),
-            "hal_own_p99_us": float(np.percentile(us, 99)), "missed_replies": missed}
+            "hal_own_p99_us": float(np.percentile(us, 99)), "missed_replies": missed,
+            "frames_sent": len(sent), "frames_received": len(received),
+            "floor_p50_us": float(np.median(floor_us)),
+            "floor_p99_us": float(np.percentile(floor_us, 99)),
+            "own_over_floor_p50": float(np.median(us) / np.median(floor_us))}
+
+
+def floor(cycles: int, buses: list[str], sent, received) -> np.ndarray:
+    """Per cycle, the time python-can ``virtual`` alone takes for the HAL's frames of one
+    cycle: its sends, and the receives of the replies (each bus drained to an empty recv, as
+    the HAL does); the replies are put on the bus outside the timed span."""
+    import can
+
+    hal_side = {n: can.Bus(interface="virtual", channel=f"floor-{n}") for n in buses}
+    device_side = {n: can.Bus(interface="virtual", channel=f"floor-{n}") for n in buses}
+    out = np.empty(cycles)
+    try:
+        for k in range(cycles):
+            t0 = time.perf_counter_ns()
+            for name, msg in sent:
+                hal_side[name].send(msg, timeout=0.0)
+            t_sent = time.perf_counter_ns()
+            for bus in device_side.values():  # untimed: the devices' part
+                while bus.recv(0.0) is not None:
+                    pass
+            for name, msg in received:
+                device_side[name].send(msg)
+            t1 = time.perf_counter_ns()
+            for bus in hal_side.values():
+                while bus.recv(0.0) is not None:
+                    pass
+            out[k] = (t_sent - t0) + (time.perf_counter_ns() - t1)
+    finally:
+        for bus in [*hal_side.values(), *device_side.values()]:
+            bus.shutdown()
+    return out
 
 
 CLIENT = textwrap.dedent("""
@@ -218,10 +315,17 @@ def main() -> int:
           f"{r['read_write_p50_us']:.0f} us, p99 {r['read_write_p99_us']:.0f} us over "
           f"{r['cycles']} cycles, {r['missed_replies']} missed replies; the HAL thread's own "
           f"CPU time per cycle p50 {r['hal_cpu_p50_us']:.0f} us, p99 {r['hal_cpu_p99_us']:.0f} us")
+    load = ForeignLoad()
     r = result["inline"] = inline(args.cycles)
+    r["foreign_load_cores"] = load.cores()
     print(f"in-process, devices served inline (their time subtracted): the HAL's own read+write "
           f"p50 {r['hal_own_p50_us']:.0f} us, p99 {r['hal_own_p99_us']:.0f} us over "
           f"{r['cycles']} cycles, {r['missed_replies']} missed replies")
+    print(f"floor, python-can virtual alone for the same {r['frames_sent']} sent and "
+          f"{r['frames_received']} received frames per cycle: p50 {r['floor_p50_us']:.0f} us, "
+          f"p99 {r['floor_p99_us']:.0f} us; HAL own / floor (p50) "
+          f"{r['own_over_floor_p50']:.2f}; foreign load {r['foreign_load_cores']:.2f} cores "
+          f"of {os.cpu_count()}")
     if args.cross_process:
         c = result["cross_process"] = cross_process(args.seconds)
         print(f"cross-process (udp_multicast in a private namespace), {args.seconds:g} s at "

@@ -66,6 +66,7 @@ from common.can.device import CyclicDrive, CyclicSensor, drive_protocol, sensor_
 from common.can.hardware import (
     ALWAYS_HELD,
     HardwareConfig,
+    device_class,
     load_hardware,
 )
 from common.config import NodeConfig
@@ -100,10 +101,19 @@ def wrench_sensor_to_tool(wrench_sensor, R_tool_sensor: np.ndarray,
         f_T   = R f_S
         tau_T = R tau_S + p x f_T
     """
-    wrench_sensor = np.asarray(wrench_sensor, dtype=float)
-    force_tool = R_tool_sensor @ wrench_sensor[:3]
-    torque_tool = R_tool_sensor @ wrench_sensor[3:] + np.cross(p_tool_sensor, force_tool)
-    return np.concatenate([force_tool, torque_tool])
+    fx, fy, fz, tx, ty, tz = np.asarray(wrench_sensor, dtype=float).tolist()
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = np.asarray(R_tool_sensor,
+                                                                   dtype=float).tolist()
+    px, py, pz = np.asarray(p_tool_sensor, dtype=float).tolist()
+    # plain float arithmetic: np.cross on 3-vectors costs ~40 us, more than the whole bus
+    # exchange of a cycle (bench/can_hal.py)
+    f0 = r00 * fx + r01 * fy + r02 * fz
+    f1 = r10 * fx + r11 * fy + r12 * fz
+    f2 = r20 * fx + r21 * fy + r22 * fz
+    return np.array([f0, f1, f2,
+                     r00 * tx + r01 * ty + r02 * tz + py * f2 - pz * f1,
+                     r10 * tx + r11 * ty + r12 * tz + pz * f0 - px * f2,
+                     r20 * tx + r21 * ty + r22 * tz + px * f1 - py * f0])
 
 
 class _HardwareFile:
@@ -206,6 +216,7 @@ class CanSlaveHal(_HardwareFile, Hal):
         self._cycle_error_frames = 0
         self._error_cycles = 0  # consecutive cycles with error frames
         self.unclaimed_frames = 0
+        self._route: dict[int, object] = {}  # CAN id -> its one device (_route_frames)
         ft = self.hw.ft_sensor
         self._R_tool_sensor = np.eye(3) if ft is None else rotation_rpy(ft.mounting_rpy)
         self._p_tool_sensor = np.zeros(3) if ft is None else np.array(ft.mounting_xyz)
@@ -247,8 +258,10 @@ class CanSlaveHal(_HardwareFile, Hal):
             for drive in self.drives:  # configured so far: detach them (none is enabled)
                 drive.close()
             self.drives, self._drive_buses, self.sensor, self._sync_buses = [], [], None, []
+            self._route = {}
             self._close_buses()
             raise HalError(f"CAN HAL: {exc}") from exc
+        self._route_frames()
         logger.info("CAN HAL configured: %d drives, %s\n%s", len(self.drives),
                     "F/T sensor" if self.sensor else "no F/T sensor",
                     format_loads(self.loads, 1.0 / self.period))
@@ -368,6 +381,7 @@ class CanSlaveHal(_HardwareFile, Hal):
         if self.sensor is not None:
             self.sensor.close()
         self.drives, self._drive_buses, self.sensor, self._sync_buses = [], [], None, []
+        self._route = {}
         self._close_buses()
 
     def _close_buses(self) -> None:
@@ -396,10 +410,26 @@ class CanSlaveHal(_HardwareFile, Hal):
                 self._send(bus, msg)
         return np.array([d.applied_torque_joint_Nm for d in self.drives])
 
+    def _route_frames(self) -> None:
+        """A frame's id -> the one device that uses it (its class's ``can_ids``), so that
+        ``_dispatch`` offers most frames to one device; ids several devices use (the same node
+        id on two buses, a reply id shared by motors) are offered to every device in turn."""
+        owners: dict[int, list] = {}
+        devices = list(zip(self.drives, self.drive_configs, strict=True))
+        if self.sensor is not None:
+            devices.append((self.sensor, self.hw.ft_sensor))
+        for dev, table in devices:
+            for can_id in device_class(table).can_ids(table, self.hw):
+                owners.setdefault(can_id, []).append(dev)
+        self._route = {can_id: devs[0] for can_id, devs in owners.items() if len(devs) == 1}
+
     def _dispatch(self, msg: can.Message) -> None:
         if msg.is_error_frame:
             self.error_frames += 1
             self._cycle_error_frames += 1
+            return
+        device = self._route.get(msg.arbitration_id)
+        if device is not None and device.on_frame(msg):
             return
         for drive in self.drives:
             if drive.on_frame(msg):
