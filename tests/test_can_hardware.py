@@ -103,7 +103,8 @@ def test_no_docstring_or_comment_calls_mode_10_csp():
         for path in (ROOT / folder).rglob("*"):
             if path.suffix in (".py", ".toml", ".md", ".sh"):
                 assert "CSP" not in path.read_text(), f"{path.relative_to(ROOT)} names CSP"
-    assert "CSP" not in (ROOT / "README.md").read_text()
+    for doc in ("README.md", "docs/can.md"):
+        assert "CSP" not in (ROOT / doc).read_text(), doc
 
 
 @pytest.mark.parametrize("keep_rated", [True, False])

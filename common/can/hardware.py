@@ -15,9 +15,12 @@ A TOML file describes the buses, one drive per joint and the force/torque sensor
 
     [[drives]]
     joint = "joint1"             # a joint of the robot model, in q order
-    protocol = "cia402"          # "cia402" (CST, cyclic synchronous torque: 0x6060 = 10) or
-                                 # "mit" (mini-cheetah)
-    node_id = 1                  # CANopen node id 1..127 (cia402) or motor CAN id 1..127 (mit)
+    protocol = "cia402"          # a drive protocol of common.can.device: "cia402" (CST, cyclic
+                                 # synchronous torque: 0x6060 = 10), "mit" (mini-cheetah) or
+                                 # "damiao" (DM-J motors in MIT mode); the keys below marked
+                                 # cia402 are that protocol's Table (mit: model; damiao:
+                                 # model, master_id, max_temperature_C)
+    node_id = 1                  # CANopen node id 1..127 (cia402) or motor CAN id 1..127
     bus = "drives"
     gear_ratio = 113.0           # motor turns per joint turn (> 0)
     rated_torque = 0.3           # cia402: motor rated torque 0x6076 (N m at the motor), the
@@ -84,6 +87,7 @@ The CAN identifiers each device uses on its bus (the collision check) are the de
 - The HAL itself, on every bus with a CiA 402 drive: its heartbeat 0x700 + ``[heartbeat]
   node_id``.
 - MIT motor ``n``: commands on ``n``; replies on the host id 0x000 (motor id in byte 0).
+- Damiao motor ``n``: commands on ``n``, feedback on its ``master_id``.
 - ATI sensor with 7-bit base id ``b``: requests and responses on ``(b << 4) | opcode``, i.e.
   ``0x10 b`` .. ``0x10 b + 0x0F`` (base 0x20 uses 0x200-0x20F: keep it off a CiA 402 bus, whose
   RPDO1 ids are 0x200+n, or pick another base).
