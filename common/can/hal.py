@@ -61,12 +61,12 @@ import canopen
 import numpy as np
 
 from common import model as robot_model
-from common.can import ati, cia402
 from common.can.busload import bus_loads, format_loads
-from common.can.device import drive_protocol
+from common.can.device import CyclicDrive, CyclicSensor, drive_protocol, sensor_protocol
 from common.can.hardware import (
     ALWAYS_HELD,
     HardwareConfig,
+    device_class,
     load_hardware,
 )
 from common.config import NodeConfig
@@ -101,10 +101,19 @@ def wrench_sensor_to_tool(wrench_sensor, R_tool_sensor: np.ndarray,
         f_T   = R f_S
         tau_T = R tau_S + p x f_T
     """
-    wrench_sensor = np.asarray(wrench_sensor, dtype=float)
-    force_tool = R_tool_sensor @ wrench_sensor[:3]
-    torque_tool = R_tool_sensor @ wrench_sensor[3:] + np.cross(p_tool_sensor, force_tool)
-    return np.concatenate([force_tool, torque_tool])
+    fx, fy, fz, tx, ty, tz = np.asarray(wrench_sensor, dtype=float).tolist()
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = np.asarray(R_tool_sensor,
+                                                                   dtype=float).tolist()
+    px, py, pz = np.asarray(p_tool_sensor, dtype=float).tolist()
+    # plain float arithmetic: np.cross on 3-vectors costs ~40 us, more than the whole bus
+    # exchange of a cycle (bench/can_hal.py)
+    f0 = r00 * fx + r01 * fy + r02 * fz
+    f1 = r10 * fx + r11 * fy + r12 * fz
+    f2 = r20 * fx + r21 * fy + r22 * fz
+    return np.array([f0, f1, f2,
+                     r00 * tx + r01 * ty + r02 * tz + py * f2 - pz * f1,
+                     r10 * tx + r11 * ty + r12 * tz + pz * f0 - px * f2,
+                     r20 * tx + r21 * ty + r22 * tz + px * f1 - py * f0])
 
 
 class _HardwareFile:
@@ -193,10 +202,12 @@ class CanSlaveHal(_HardwareFile, Hal):
         self._turning_off = False
         self.buses: dict[str, can.BusABC] = {}
         self._opened: list[can.BusABC] = []
-        self.drives: list = []
+        self.drives: list[CyclicDrive] = []
         self._drive_buses: list[can.BusABC] = []  # each drive's bus, in the order of drives
-        self.sensor: ati.AtiFtSensor | None = None
-        self._sync_buses: list[str] = []
+        self.sensor: CyclicSensor | None = None
+        self._sensor_bus: can.BusABC | None = None
+        # (bus name, drive class) of every bus with drives that act on its SYNC
+        self._sync_buses: list[tuple[str, type[CyclicDrive]]] = []
         self._misses: dict[str, int] = {}
         self.missed_replies = 0
         self.send_errors = 0
@@ -205,6 +216,7 @@ class CanSlaveHal(_HardwareFile, Hal):
         self._cycle_error_frames = 0
         self._error_cycles = 0  # consecutive cycles with error frames
         self.unclaimed_frames = 0
+        self._route: dict[int, object] = {}  # CAN id -> its one device (_route_frames)
         ft = self.hw.ft_sensor
         self._R_tool_sensor = np.eye(3) if ft is None else rotation_rpy(ft.mounting_rpy)
         self._p_tool_sensor = np.zeros(3) if ft is None else np.array(ft.mounting_xyz)
@@ -231,22 +243,25 @@ class CanSlaveHal(_HardwareFile, Hal):
                 bus = self.buses[d.bus]
                 drive = drive_protocol(d.protocol).from_hardware(
                     d, self.hw, bus, networks[d.bus], self.drive_watchdog)
-                if drive.uses_sync and d.bus not in self._sync_buses:
-                    self._sync_buses.append(d.bus)
+                if drive.uses_sync and (d.bus, type(drive)) not in self._sync_buses:
+                    self._sync_buses.append((d.bus, type(drive)))
                 drive.configure(self.configure_timeout_s)
                 self.drives.append(drive)
                 self._drive_buses.append(bus)
             if self.hw.ft_sensor is not None:
                 ft = self.hw.ft_sensor
-                self.sensor = ati.AtiFtSensor(ati.FtSensorConfig(
-                    base_id=ft.base_id, calibration_index=ft.calibration), self.buses[ft.bus])
+                self._sensor_bus = self.buses[ft.bus]
+                self.sensor = sensor_protocol(ft.protocol).from_hardware(
+                    ft, self.hw, self._sensor_bus, networks[ft.bus], self.drive_watchdog)
                 self.sensor.configure(self.configure_timeout_s)
         except (HalError, ValueError, can.CanError) as exc:
             for drive in self.drives:  # configured so far: detach them (none is enabled)
                 drive.close()
             self.drives, self._drive_buses, self.sensor, self._sync_buses = [], [], None, []
+            self._route = {}
             self._close_buses()
             raise HalError(f"CAN HAL: {exc}") from exc
+        self._route_frames()
         logger.info("CAN HAL configured: %d drives, %s\n%s", len(self.drives),
                     "F/T sensor" if self.sensor else "no F/T sensor",
                     format_loads(self.loads, 1.0 / self.period))
@@ -363,7 +378,10 @@ class CanSlaveHal(_HardwareFile, Hal):
         self._torque_off(pre_operational=True)
         for drive in self.drives:
             drive.close()
+        if self.sensor is not None:
+            self.sensor.close()
         self.drives, self._drive_buses, self.sensor, self._sync_buses = [], [], None, []
+        self._route = {}
         self._close_buses()
 
     def _close_buses(self) -> None:
@@ -392,10 +410,26 @@ class CanSlaveHal(_HardwareFile, Hal):
                 self._send(bus, msg)
         return np.array([d.applied_torque_joint_Nm for d in self.drives])
 
+    def _route_frames(self) -> None:
+        """A frame's id -> the one device that uses it (its class's ``can_ids``), so that
+        ``_dispatch`` offers most frames to one device; ids several devices use (the same node
+        id on two buses, a reply id shared by motors) are offered to every device in turn."""
+        owners: dict[int, list] = {}
+        devices = list(zip(self.drives, self.drive_configs, strict=True))
+        if self.sensor is not None:
+            devices.append((self.sensor, self.hw.ft_sensor))
+        for dev, table in devices:
+            for can_id in device_class(table).can_ids(table, self.hw):
+                owners.setdefault(can_id, []).append(dev)
+        self._route = {can_id: devs[0] for can_id, devs in owners.items() if len(devs) == 1}
+
     def _dispatch(self, msg: can.Message) -> None:
         if msg.is_error_frame:
             self.error_frames += 1
             self._cycle_error_frames += 1
+            return
+        device = self._route.get(msg.arbitration_id)
+        if device is not None and device.on_frame(msg):
             return
         for drive in self.drives:
             if drive.on_frame(msg):
@@ -434,7 +468,7 @@ class CanSlaveHal(_HardwareFile, Hal):
             if not drive.sample_ready:
                 return bus
         if self.sensor is not None and not self.sensor.sample_ready:
-            return self.buses[self.hw.ft_sensor.bus]
+            return self._sensor_bus
         return None
 
     def _sync_and_collect(self, timeout_s: float) -> None:
@@ -448,20 +482,20 @@ class CanSlaveHal(_HardwareFile, Hal):
                 self._dispatch(msg)
                 msg = bus.recv(0.0)
         now = time.monotonic()
-        if now - self._last_heartbeat >= self.heartbeat_period_s and self._sync_buses:
+        heartbeat = now - self._last_heartbeat >= self.heartbeat_period_s and bool(
+            self._sync_buses)
+        if heartbeat:
             self._last_heartbeat = now
-            for name in self._sync_buses:
-                self._send(self.buses[name], cia402.heartbeat_frame(
-                    self.hw.heartbeat.node_id, cia402.NmtState.OPERATIONAL))
             self.heartbeats_sent += 1
-        for name in self._sync_buses:
-            self._send(self.buses[name], cia402.sync_frame())
+        for name, drive_class in self._sync_buses:  # the heartbeat when due, and the SYNC
+            for msg in drive_class.bus_cycle_frames(self.hw, heartbeat):
+                self._send(self.buses[name], msg)
         for drive in self.drives:
             if drive.uses_sync:
                 drive.sync_sent()
         if self.sensor is not None:
             for msg in self.sensor.request_frames():
-                self._send(self.buses[self.hw.ft_sensor.bus], msg)
+                self._send(self._sensor_bus, msg)
         self._exchange(time.monotonic() + timeout_s)
 
     def _read(self, t_ns: int) -> HalReading:
