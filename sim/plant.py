@@ -24,6 +24,13 @@ with the gear friction ``f`` on the motor side, and the encoders on the motors (
 on a geared arm with motor encoders: the force control problem becomes non-collocated. The link
 side keeps the URDF's inertia, rotor bodies included if it has them.
 
+Each sub-step calls Pinocchio three times (``computeFrameJacobian``, ``crba``,
+``nonLinearEffects``) and hands the arrays to one compiled kernel (:mod:`sim.plant_kernel`,
+numba) for the contact, the friction and the integration, for any robot the project loads.
+``SlavePlant(..., reference=True)`` runs the same sub-step as plain Python instead: the
+reference the kernel is tested against (``tests/test_plant_kernel.py``), and about five times
+slower.
+
 Controllers see only :meth:`SlavePlant.read`: quantized encoders, a velocity estimated from them,
 and a biased, noisy, band-limited F/T sensor, in the sensor (tool) frame. Ground truth (true
 state, true contact force, the power through each port) is in :attr:`SlavePlant.truth`, for
@@ -199,6 +206,8 @@ class SlavePlant:
             the tool's start position.
         period: control period (s).
         rng: random generator for the sensor noise.
+        reference: run each sub-step as plain Python (the reference implementation) instead
+            of the compiled kernel of :mod:`sim.plant_kernel`.
     """
 
     def __init__(
@@ -208,6 +217,8 @@ class SlavePlant:
         wall: WallConfig,
         period: float,
         rng: np.random.Generator,
+        *,
+        reference: bool = False,
     ):
         self.model = model
         self.config = config
@@ -226,6 +237,7 @@ class SlavePlant:
         if limits.shape != (n,):
             raise ValueError(f"slave.torque_limit needs {n} entries, got {limits.size}")
         self.torque_limit = limits
+        self._neg_torque_limit = -limits
         self.tau_cmd = np.zeros(n)
         self.t = 0.0
         self.compliant = bool(config.joint_stiffness)
@@ -240,6 +252,9 @@ class SlavePlant:
         self._pd = model.data
         self._tool = model.pin_model.getFrameId(model.tool_frame)
         self._lower_pairs = [(i, j) for i in range(n) for j in range(i)]
+        # A live view of the tool frame's world position in Pinocchio's workspace: current
+        # after each computeFrameJacobian, without an SE3 object per sub-step.
+        self._tool_translation = self._pd.oMf[self._tool].translation
         start = model.tool_position(self.q)
         self.wall = Wall(wall, start)
         # Sensors
@@ -251,16 +266,41 @@ class SlavePlant:
         self._ft_bias = np.array(fs.bias, dtype=float)
         self._ft_noise = fs.noise_std
         pos, R, J, xd = model.tool_state(self.q, self.v)
+        self.reference = reference
+        if not reference:
+            self._setup_kernel()
         self.truth = PlantTruth(
             q=self.q.copy(), v=self.v.copy(), tool_position=pos, tool_velocity=xd,
             F_e_world=np.zeros(3), in_contact=False, tau_applied=np.zeros(n),
         )
 
+    def _setup_kernel(self) -> None:
+        """The compiled sub-step's arrays (:mod:`sim.plant_kernel`), allocated once."""
+        from sim import plant_kernel as pk  # imports numba: only when a plant is built
+
+        self._kernel = pk
+        fr, wall = self.friction, self.wall
+        plant = pk.plant_array(self.n)
+        plant[pk.COULOMB], plant[pk.STICTION], plant[pk.VISCOUS] = (
+            fr.coulomb, fr.stiction, fr.viscous)
+        plant[pk.CAN_STICK] = fr.can_stick
+        if self.compliant:
+            plant[pk.STIFFNESS], plant[pk.DAMPING] = self._K, self._D
+            n0 = pk.ROWS + pk.MOTOR_INERTIA * self.n
+            plant[n0:n0 + self.n] = self._B
+        scalars = pk.scalar_array()
+        scalars[[pk.DT, pk.STRIBECK_VELOCITY, pk.X_WALL, pk.WALL_K, pk.WALL_B,
+                 pk.HUNT_CROSSLEY, pk.ALPHA, pk.DOT_FUSED]] = (
+            self.dt, fr.stribeck_velocity, wall.x_wall if wall.present else -math.inf,
+            wall.k, wall.b, 1.0 if wall.hunt_crossley else 0.0, self._ft_filter.alpha,
+            1.0 if pk.numpy_dot_is_fused() else 0.0)
+        self._plant_array, self._scalars = plant, scalars
+
     # -- sensors ----------------------------------------------------------------------------
     def _quantize(self, q: np.ndarray) -> np.ndarray:
         if self._res <= 0:
             return q.copy()
-        return np.round(q / self._res) * self._res
+        return np.rint(q / self._res) * self._res  # np.round to 0 decimals, without its wrapper
 
     def read(self) -> SensorReading:
         """Sample the sensors at the current time (call once per control period)."""
@@ -274,15 +314,23 @@ class SlavePlant:
         (N, N m), in the tool frame (the sensor is modelled at the tool frame's origin, with
         its axes; the contact force acts there, so the torque part is zero). Device emulators
         read it without the encoders."""
-        R = self.model.tool_rotation(self.q)
+        pin.framesForwardKinematics(self._pm, self._pd, self.q)
+        R = self._pd.oMf[self._tool].rotation.copy()  # R_world_tool
         force_sensor = R.T @ self._ft_filter.y + self._ft_bias
         if self._ft_noise > 0:
             force_sensor = force_sensor + self.rng.normal(0.0, self._ft_noise, 3)
-        return np.concatenate([force_sensor, np.zeros(3)])
+        wrench = np.zeros(6)
+        wrench[:3] = force_sensor
+        return wrench
 
     # -- dynamics ---------------------------------------------------------------------------
     def step(self, tau_cmd: np.ndarray) -> None:
         """Apply ``tau_cmd`` (clipped to the actuator limits) for one control period."""
+        if not self.reference:
+            # as np.clip (NaN stays NaN), at a third of its per-call cost
+            tau = np.minimum(np.maximum(tau_cmd, self._neg_torque_limit), self.torque_limit)
+            self._step_compiled(tau)
+            return
         tau = np.clip(tau_cmd, -self.torque_limit, self.torque_limit)
         if self.compliant:
             self._step_compliant(tau)
@@ -335,13 +383,48 @@ class SlavePlant:
         self.theta, self.theta_dot = q, v_arr
         self._finish_period(tau, q_start, F_x, e_env)
 
+    def _step_compiled(self, tau: np.ndarray) -> None:
+        """One period, each sub-step Pinocchio's M, nle and J, then the compiled kernel."""
+        pk = self._kernel
+        pm, pd, tool = self._pm, self._pd, self._tool
+        frame_jacobian, crba, nle = pin.computeFrameJacobian, pin.crba, pin.nonLinearEffects
+        world_aligned, shape = pin.LOCAL_WORLD_ALIGNED, (6, self.n)
+        substep = pk.compliant_substep if self.compliant else pk.rigid_substep
+        plant, scalars, x = self._plant_array, self._scalars, self._tool_translation
+        q, v = plant[pk.Q], plant[pk.V]  # views, updated in place by the kernel
+        work_start = self.theta
+        q[:], v[:], plant[pk.TAU] = self.q, self.v, tau
+        if self.compliant:
+            plant[pk.THETA], plant[pk.THETA_DOT] = self.theta, self.theta_dot
+        scalars[pk.F_X], scalars[pk.E_ENV] = 0.0, 0.0
+        scalars[pk.FILTER_X] = self._ft_filter.y[0]
+        flat = self.n == 1  # eigenpy gives a 6 x 1 Jacobian as a vector
+        for _ in range(self.config.substeps):
+            J = frame_jacobian(pm, pd, q, tool, world_aligned)
+            if flat:
+                J = J.reshape(shape)
+            M = crba(pm, pd, q)
+            b = nle(pm, pd, q, v)
+            substep(M, b, J, x[0], plant, scalars)
+        self._ft_filter.y[0] = scalars[pk.FILTER_X]
+        self.q, self.v = q.copy(), v.copy()
+        if self.compliant:
+            self.theta, self.theta_dot = plant[pk.THETA].copy(), plant[pk.THETA_DOT].copy()
+        else:
+            self.theta, self.theta_dot = self.q, self.v
+        self._finish_period(tau, work_start, float(scalars[pk.F_X]),
+                            float(scalars[pk.E_ENV]))
+
     def _finish_period(self, tau: np.ndarray, work_start: np.ndarray, F_x: float,
                        e_env: float) -> None:
         q, v = self.q, self.v
         truth = self.truth
         self.t += self.period
         self.tau_cmd = tau
-        pos, _, _, xd = self.model.tool_state(q, v)
+        # as model.tool_state, without its copies
+        J = pin.computeFrameJacobian(self._pm, self._pd, q, self._tool, pin.LOCAL_WORLD_ALIGNED)
+        pos = self._tool_translation.copy()
+        xd = J.reshape(6, self.n)[:3] @ v
         truth.q, truth.v = q.copy(), v.copy()
         truth.tool_position, truth.tool_velocity = pos, xd
         truth.F_e_world = np.array([-F_x, 0.0, 0.0])
