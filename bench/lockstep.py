@@ -1,41 +1,260 @@
-"""Speed of the lockstep simulation, through the shipped nodes.
+"""Speed of the lockstep simulation through the shipped nodes, against the plant alone.
 
 Each tick runs the shipped ``SlaveNode`` and ``MasterNode`` cycles (supervisor, MBFC, the
 messages encoded and decoded, the simulated HALs) over the simulated network
 (``sim.lockstep``), so these figures are what one cycle of both nodes costs in simulation.
 
-1. One 5 s impact run (from the slave's engagement; position-position with MBFC against
-   aluminum, the 2-DOF arm, plant at 10 kHz), repeated: the real-time factor (simulated s
-   per wall-clock s), median and worst.
-2. The whole section 5 matrix (8 runs x 5 s) as ``python -m sim experiments`` runs it, with
-   the default two worker processes: wall-clock seconds.
+Each repeat, interleaved so that the machine's load falls on all of them alike:
+
+1. the impact run (position-position with MBFC against aluminum, the 2-DOF arm, plant at
+   10 kHz): its whole simulated time (engagement, then 5 s) over its wall-clock time, the
+   real-time factor, and the wall-clock time per tick;
+2. the floor: the slave plant alone (``sim.plant.SlavePlant``, ``step`` and ``read`` once per
+   period) for the same simulated time, with the very torques the run's slave commanded,
+   compiled (the default) and with ``reference=True`` (the plain-Python sub-step);
+3. the foreign CPU load during each of them: the machine's busy share (``/proc/stat``) minus
+   this process's own CPU time, as a share of both cores.
+
+Printed: medians with the spread (min-max) over the repeats, and the ratios tick / plant and
+reference / compiled. Then, once: what the compiled plant costs before its first period in a
+fresh interpreter, cold (an empty numba cache: compilation) and warm (the cache filled), and
+the whole section 5 matrix (8 runs x 5 s) as ``python -m sim experiments`` runs it.
 
 The gains are checked first (MBFC's ``K_v dt < lambda_min(M)``, exit 2 when refused), and a
 run that diverges (non-finite torque or state) ends the benchmark with exit 1: a speed figure
 of a run that produced NaN means nothing. Ctrl-C / SIGTERM stop it with 130 / 143.
+
+``--profile-summary FILE`` instead prints the inclusive and own shares per function of a
+py-spy raw profile of this benchmark (``bench/README.md`` gives the command).
 """
 
 from __future__ import annotations
 
 import argparse
+import collections
+import contextlib
 import json
+import os
+import re
+import subprocess
 import sys
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 
+import sim.hal
+from common.model import load
 from common.process import Interrupted, raise_on_stop_signals
 from sim import experiments
 from sim.config import ConfigError, load_config
+from sim.plant import SlavePlant
+
+ROOT = Path(__file__).resolve().parents[1]
+SPEC = experiments.RunSpec("position-position", True, "aluminum")
+
+
+def _machine_jiffies() -> tuple[int, int]:
+    """(busy, total) jiffies of the whole machine, from /proc/stat."""
+    fields = [int(v) for v in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
+    return sum(fields) - fields[3] - fields[4], sum(fields)
+
+
+class Measured:
+    """Wall-clock time and the foreign CPU load (share of all cores) over a ``with`` block."""
+
+    def __enter__(self):
+        self._busy, self._total = _machine_jiffies()
+        t = os.times()
+        self._own = t.user + t.system + t.children_user + t.children_system
+        self._t0 = time.perf_counter()
+        return self
+
+    def __exit__(self, *exc):
+        self.wall_s = time.perf_counter() - self._t0
+        busy, total = _machine_jiffies()
+        t = os.times()
+        own_s = t.user + t.system + t.children_user + t.children_system - self._own
+        own = own_s * os.sysconf("SC_CLK_TCK")
+        self.foreign = max(0.0, (busy - self._busy - own) / max(1, total - self._total))
+        return False
+
+
+@contextlib.contextmanager
+def _recorded_slave_torques():
+    """The torques the slave HAL hands its plant, period by period (a list filled in)."""
+    torques: list[np.ndarray] = []
+
+    class RecordingPlant(SlavePlant):
+        def step(self, tau_cmd):
+            torques.append(np.array(tau_cmd, dtype=float))
+            super().step(tau_cmd)
+
+    original = sim.hal.SlavePlant
+    sim.hal.SlavePlant = RecordingPlant
+    try:
+        yield torques
+    finally:
+        sim.hal.SlavePlant = original
+
+
+def _plant_alone(config, torques, reference: bool) -> float:
+    """Wall-clock seconds to step a fresh plant through ``torques`` (and read it each period),
+    the scenario's robot, friction, sensors and wall."""
+    model = load(config.slave.robot)
+    plant = SlavePlant(model, config.slave, config.environment_presets[SPEC.environment],
+                       config.control.period, np.random.default_rng(0), reference=reference)
+    plant.step(np.zeros(model.nv))  # anything done once (a numba cache load) is not timed
+    t0 = time.perf_counter()
+    for tau in torques:
+        plant.step(tau)
+        plant.read()
+    return time.perf_counter() - t0
+
+
+_FIRST_PERIOD = """
+import time
+t0 = time.perf_counter()
+import numpy as np
+from common.model import load
+from sim.config import SlaveConfig, WallConfig
+from sim.plant import SlavePlant
+plant = SlavePlant(load("paper_2dof"), SlaveConfig(), WallConfig(), 1e-3,
+                   np.random.default_rng(0))
+t1 = time.perf_counter()
+plant.step(np.zeros(2))
+print(t1 - t0, time.perf_counter() - t1)
+"""
+
+
+def _first_period_cost() -> dict:
+    """Seconds from a fresh interpreter to a built plant, and for its first period, with an
+    empty numba cache (cold: the kernels compile) and then with that cache (warm)."""
+    out = {}
+    with tempfile.TemporaryDirectory() as cache:
+        env = dict(os.environ, NUMBA_CACHE_DIR=cache)
+        for name in ("cold", "warm"):
+            result = subprocess.run([sys.executable, "-c", _FIRST_PERIOD], cwd=ROOT, env=env,
+                                    capture_output=True, text=True, timeout=600, check=True)
+            build, first = (float(v) for v in result.stdout.split())
+            out[name] = {"import_and_build_s": build, "first_period_s": first}
+    return out
+
+
+def _spread(values) -> dict:
+    values = np.asarray(values, dtype=float)
+    return {"median": float(np.median(values)), "min": float(values.min()),
+            "max": float(values.max())}
+
+
+def _bench(args, config) -> int:
+    period = config.control.period
+    rows = collections.defaultdict(list)
+    for r in range(args.repeats):
+        with _recorded_slave_torques() as torques, Measured() as run:
+            result = experiments.run_one(config, SPEC)
+        simulated_s = result.metrics["engaged_at_s"] + config.duration
+        ticks = round(simulated_s / period)  # the plant stepped once per tick (and at start)
+        rows["realtime_factor"].append(simulated_s / run.wall_s)
+        rows["tick_us"].append(1e6 * run.wall_s / ticks)
+        rows["run_foreign_load"].append(run.foreign)
+        for name, reference in (("compiled", False), ("reference", True)):
+            with Measured() as alone:
+                wall_s = _plant_alone(config, torques, reference)
+            rows[f"plant_{name}_us"].append(1e6 * wall_s / ticks)
+            rows[f"plant_{name}_foreign_load"].append(alone.foreign)
+        rows["tick_over_plant"].append(rows["tick_us"][-1] / rows["plant_compiled_us"][-1])
+        rows["reference_over_compiled"].append(
+            rows["plant_reference_us"][-1] / rows["plant_compiled_us"][-1])
+        print(f"  repeat {r + 1}/{args.repeats}: {rows['realtime_factor'][-1]:.2f}x real time, "
+              f"tick {rows['tick_us'][-1]:.0f} us, plant {rows['plant_compiled_us'][-1]:.0f} us "
+              f"(reference {rows['plant_reference_us'][-1]:.0f} us), foreign load "
+              f"{100 * run.foreign:.0f} %", flush=True)
+    result = {name: _spread(values) for name, values in rows.items()}
+    result["repeats"] = args.repeats
+    result["simulated_s_per_run"] = simulated_s
+
+    def line(label, key, unit="", scale=1.0, fmt=".1f"):
+        s = result[key]
+        print(f"{label:<44} {scale * s['median']:{fmt}}{unit}  "
+              f"({scale * s['min']:{fmt}}-{scale * s['max']:{fmt}})")
+
+    print(f"impact run (PP + MBFC, aluminum, {simulated_s:.2f} s simulated), median (min-max) "
+          f"of {args.repeats}:")
+    line("  real-time factor through the nodes", "realtime_factor", "x", fmt=".2f")
+    line("  wall clock per tick (both nodes + plant)", "tick_us", " us", fmt=".0f")
+    line("  plant alone, compiled, per period", "plant_compiled_us", " us", fmt=".0f")
+    line("  plant alone, reference, per period", "plant_reference_us", " us", fmt=".0f")
+    line("  tick / compiled plant", "tick_over_plant", "x", fmt=".2f")
+    line("  reference plant / compiled plant", "reference_over_compiled", "x", fmt=".2f")
+    line("  foreign load during the runs", "run_foreign_load", " %", 100.0, ".0f")
+    line("  foreign load, plant alone compiled", "plant_compiled_foreign_load", " %", 100.0,
+         ".0f")
+    line("  foreign load, plant alone reference", "plant_reference_foreign_load", " %", 100.0,
+         ".0f")
+    if not args.no_first_period:
+        first = _first_period_cost()
+        result["first_period"] = first
+        for name, f in first.items():
+            print(f"fresh interpreter, {name} numba cache: {f['import_and_build_s']:.2f} s to a "
+                  f"built plant, {f['first_period_s']:.2f} s for its first period")
+    if not args.no_matrix:
+        with Measured() as matrix:
+            experiments.run_matrix(config, jobs=args.jobs)
+        result["matrix_wall_s"] = matrix.wall_s
+        result["matrix_jobs"] = args.jobs
+        result["matrix_foreign_load"] = matrix.foreign
+        print(f"whole matrix (8 x {config.duration:g} s, {args.jobs} jobs): {matrix.wall_s:.1f} s "
+              f"wall clock, foreign load {100 * matrix.foreign:.0f} %")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(result, f, indent=2)
+    return 0
+
+
+def profile_summary(path: str, top: int) -> int:
+    """Inclusive and own shares per function of a py-spy raw profile (``--format raw``),
+    over the samples inside ``Lockstep.step``."""
+    inclusive, own = collections.Counter(), collections.Counter()
+    total = 0
+    for line in Path(path).read_text().splitlines():
+        stack, _, count = line.rpartition(" ")
+        frames = [re.sub(r":\d+\)$", ")", f) for f in stack.split(";")]
+        if not any(f.startswith("Lockstep.step ") for f in frames):
+            continue
+        n = int(count)
+        total += n
+        for f in set(frames):
+            inclusive[f] += n
+        own[frames[-1]] += n
+    if not total:
+        print(f"error: no samples inside Lockstep.step in {path}", file=sys.stderr)
+        return 1
+    print(f"{total} samples inside Lockstep.step; inclusive %, own %, function")
+    for f, n in inclusive.most_common(top):
+        print(f"{100 * n / total:6.1f} {100 * own[f] / total:6.1f}  {f}")
+    return 0
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__)
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--jobs", type=int, default=2)
+    parser.add_argument("--jobs", type=int, default=2, help="worker processes of the matrix")
     parser.add_argument("--config", help="experiment config (TOML), as python -m sim experiments")
+    parser.add_argument("--no-matrix", action="store_true", help="skip the whole matrix")
+    parser.add_argument("--no-first-period", action="store_true",
+                        help="skip the fresh-interpreter (numba cache) figures")
     parser.add_argument("--json", help="also write the results to this file")
+    parser.add_argument("--profile-summary", metavar="FILE",
+                        help="summarize a py-spy raw profile instead of benchmarking")
+    parser.add_argument("--top", type=int, default=40, help="functions --profile-summary lists")
     args = parser.parse_args()
+    if args.profile_summary:
+        return profile_summary(args.profile_summary, args.top)
+    if args.repeats < 1:
+        parser.error("--repeats must be >= 1")
     raise_on_stop_signals()
     try:
         config = load_config(args.config)
@@ -51,34 +270,6 @@ def main() -> int:
     except Interrupted as exc:
         print(f"bench/lockstep.py: {exc}, stopped", file=sys.stderr)
         return exc.exit_status
-
-
-def _bench(args, config) -> int:
-    spec = experiments.RunSpec("position-position", True, "aluminum")
-    factors = []
-    for _ in range(args.repeats):
-        t0 = time.perf_counter()
-        experiments.run_one(config, spec)
-        factors.append(config.duration / (time.perf_counter() - t0))
-    t0 = time.perf_counter()
-    experiments.run_matrix(config, jobs=args.jobs)
-    matrix_s = time.perf_counter() - t0
-    result = {
-        "impact_run_realtime_factor_median": float(np.median(factors)),
-        "impact_run_realtime_factor_min": float(np.min(factors)),
-        "repeats": args.repeats,
-        "matrix_wall_s": matrix_s,
-        "matrix_jobs": args.jobs,
-    }
-    median = result["impact_run_realtime_factor_median"]
-    print(f"impact run (5 s, PP + MBFC, aluminum): {median:.1f}x "
-          f"real time median, {result['impact_run_realtime_factor_min']:.1f}x worst "
-          f"of {args.repeats}")
-    print(f"whole matrix (8 x 5 s, {args.jobs} jobs): {matrix_s:.1f} s wall clock")
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(result, f, indent=2)
-    return 0
 
 
 if __name__ == "__main__":
