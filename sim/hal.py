@@ -104,10 +104,9 @@ class SimSlaveHal(Hal):
         if not self._advanced:
             self.plant.step(np.zeros(self.n))  # a cycle with the torque off
         self._advanced = False
-        r = self.plant.read()
-        return HalReading(t_ns=t_ns, t_sample_ns=t_ns, q=r.q, v=r.v,
-                          wrench_sensor=r.wrench_sensor, state=self.state,
-                          fault_reason=self.fault_reason)
+        q, v, wrench = self.plant.sample()
+        return HalReading(t_ns=t_ns, t_sample_ns=t_ns, q=q, v=v, wrench_sensor=wrench,
+                          state=self.state, fault_reason=self.fault_reason)
 
     def _write(self, t_ns: int, tau: np.ndarray) -> None:
         self.plant.step(tau)

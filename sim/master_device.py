@@ -78,7 +78,7 @@ class MasterDevice:
     def _quantize(self, x: np.ndarray) -> np.ndarray:
         if self._res <= 0:
             return x.copy()
-        return np.round(x / self._res) * self._res
+        return np.rint(x / self._res) * self._res  # np.round to 0 decimals, without its wrapper
 
     def read(self) -> tuple[np.ndarray, np.ndarray]:
         """Encoder position (m) and estimated velocity (m/s) of the handle."""

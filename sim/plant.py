@@ -304,10 +304,15 @@ class SlavePlant:
 
     def read(self) -> SensorReading:
         """Sample the sensors at the current time (call once per control period)."""
+        q_meas, v_meas, wrench = self.sample()
+        return SensorReading(t=self.t, q=q_meas, v=v_meas, wrench_sensor=wrench)
+
+    def sample(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`read` as a tuple ``(q, v, wrench_sensor)``, for the HAL's 1 kHz path."""
         q_meas = self._quantize(self.theta if self.compliant else self.q)
         v_meas = self._v_filter.update((q_meas - self._q_meas_prev) / self.period).copy()
         self._q_meas_prev = q_meas
-        return SensorReading(t=self.t, q=q_meas, v=v_meas, wrench_sensor=self.sensor_wrench())
+        return q_meas, v_meas, self.sensor_wrench()
 
     def sensor_wrench(self) -> np.ndarray:
         """What the F/T sensor measures now: the filtered contact wrench with bias and noise
