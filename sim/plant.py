@@ -255,6 +255,7 @@ class SlavePlant:
         # A live view of the tool frame's world position in Pinocchio's workspace: current
         # after each computeFrameJacobian, without an SE3 object per sub-step.
         self._tool_translation = self._pd.oMf[self._tool].translation
+        self._tool_rotation = self._pd.oMf[self._tool].rotation
         start = model.tool_position(self.q)
         self.wall = Wall(wall, start)
         # Sensors
@@ -320,7 +321,7 @@ class SlavePlant:
         its axes; the contact force acts there, so the torque part is zero). Device emulators
         read it without the encoders."""
         pin.framesForwardKinematics(self._pm, self._pd, self.q)
-        R = self._pd.oMf[self._tool].rotation.copy()  # R_world_tool
+        R = self._tool_rotation.copy()  # R_world_tool, C order as model.tool_rotation gives
         force_sensor = R.T @ self._ft_filter.y + self._ft_bias
         if self._ft_noise > 0:
             force_sensor = force_sensor + self.rng.normal(0.0, self._ft_noise, 3)
