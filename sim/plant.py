@@ -296,6 +296,18 @@ class SlavePlant:
             wall.k, wall.b, 1.0 if wall.hunt_crossley else 0.0, self._ft_filter.alpha,
             1.0 if pk.numpy_dot_is_fused() else 0.0)
         self._plant_array, self._scalars = plant, scalars
+        # Compile (or load from numba's cache) now, not in the first control period: a node
+        # builds its plant before its 1 kHz loop starts. On copies, with Pinocchio's arrays at
+        # the initial state so that the very specialization the periods call is the one built.
+        plant, scalars = plant.copy(), scalars.copy()
+        plant[pk.Q], plant[pk.V] = self.q, self.v
+        J = pin.computeFrameJacobian(self._pm, self._pd, plant[pk.Q], self._tool,
+                                     pin.LOCAL_WORLD_ALIGNED)
+        substep = pk.compliant_substep if self.compliant else pk.rigid_substep
+        substep(pin.crba(self._pm, self._pd, plant[pk.Q]),
+                pin.nonLinearEffects(self._pm, self._pd, plant[pk.Q], plant[pk.V]),
+                J.reshape(6, self.n) if self.n == 1 else J, float(self._tool_translation[0]),
+                plant, scalars)
 
     # -- sensors ----------------------------------------------------------------------------
     def _quantize(self, q: np.ndarray) -> np.ndarray:
