@@ -9,11 +9,13 @@ Each repeat, interleaved so that the machine's load falls on all of them alike:
 1. the impact run (position-position with MBFC against aluminum, the 2-DOF arm, plant at
    10 kHz): its whole simulated time (engagement, then 5 s) over its wall-clock time, the
    real-time factor, and the wall-clock time per tick;
-2. the floor: the slave plant alone (``sim.plant.SlavePlant``, ``step`` and ``read`` once per
-   period) for the same simulated time, with the very torques the run's slave commanded,
-   compiled (the default) and with ``reference=True`` (the plain-Python sub-step);
-3. the foreign CPU load during each of them: the machine's busy share (``/proc/stat``) minus
-   this process's own CPU time, as a share of both cores.
+2. the floor: the slave plant alone (``sim.plant.SlavePlant``, ``step`` and ``sample`` once
+   per period, as the sim HAL calls them) for the same simulated time, with the very torques
+   the run's slave commanded, compiled (the default) and with ``reference=True`` (the
+   plain-Python sub-step);
+3. for each of them, this process's CPU time too (less sensitive to other processes than the
+   wall clock on a shared machine), and the foreign CPU load: the machine's busy share
+   (``/proc/stat``) minus this process's own CPU time, as a share of all cores.
 
 Printed: medians with the spread (min-max) over the repeats, and the ratios tick / plant and
 reference / compiled. Then, once: what the compiled plant costs before its first period in a
@@ -62,17 +64,20 @@ def _machine_jiffies() -> tuple[int, int]:
 
 
 class Measured:
-    """Wall-clock time and the foreign CPU load (share of all cores) over a ``with`` block."""
+    """Over a ``with`` block: wall-clock time, this process's CPU time, and the foreign CPU
+    load (share of all cores)."""
 
     def __enter__(self):
         self._busy, self._total = _machine_jiffies()
         t = os.times()
         self._own = t.user + t.system + t.children_user + t.children_system
+        self._cpu0 = time.process_time()
         self._t0 = time.perf_counter()
         return self
 
     def __exit__(self, *exc):
         self.wall_s = time.perf_counter() - self._t0
+        self.cpu_s = time.process_time() - self._cpu0
         busy, total = _machine_jiffies()
         t = os.times()
         own_s = t.user + t.system + t.children_user + t.children_system - self._own
@@ -99,18 +104,17 @@ def _recorded_slave_torques():
         sim.hal.SlavePlant = original
 
 
-def _plant_alone(config, torques, reference: bool) -> float:
-    """Wall-clock seconds to step a fresh plant through ``torques`` (and read it each period),
-    the scenario's robot, friction, sensors and wall."""
+def _plant_alone(config, torques, reference: bool) -> Measured:
+    """A fresh plant (the scenario's robot, friction, sensors and wall) stepped through
+    ``torques`` and read each period, measured (building it is not)."""
     model = load(config.slave.robot)
     plant = SlavePlant(model, config.slave, config.environment_presets[SPEC.environment],
                        config.control.period, np.random.default_rng(0), reference=reference)
-    plant.step(np.zeros(model.nv))  # anything done once (a numba cache load) is not timed
-    t0 = time.perf_counter()
-    for tau in torques:
-        plant.step(tau)
-        plant.read()
-    return time.perf_counter() - t0
+    with Measured() as measured:
+        for tau in torques:
+            plant.step(tau)
+            plant.sample()
+    return measured
 
 
 _FIRST_PERIOD = """
@@ -157,20 +161,23 @@ def _bench(args, config) -> int:
         simulated_s = result.metrics["engaged_at_s"] + config.duration
         ticks = round(simulated_s / period)  # the plant stepped once per tick (and at start)
         rows["realtime_factor"].append(simulated_s / run.wall_s)
+        rows["cpu_time_factor"].append(simulated_s / run.cpu_s)
         rows["tick_us"].append(1e6 * run.wall_s / ticks)
+        rows["tick_cpu_us"].append(1e6 * run.cpu_s / ticks)
         rows["run_foreign_load"].append(run.foreign)
         for name, reference in (("compiled", False), ("reference", True)):
-            with Measured() as alone:
-                wall_s = _plant_alone(config, torques, reference)
-            rows[f"plant_{name}_us"].append(1e6 * wall_s / ticks)
+            alone = _plant_alone(config, torques, reference)
+            rows[f"plant_{name}_us"].append(1e6 * alone.wall_s / len(torques))
+            rows[f"plant_{name}_cpu_us"].append(1e6 * alone.cpu_s / len(torques))
             rows[f"plant_{name}_foreign_load"].append(alone.foreign)
         rows["tick_over_plant"].append(rows["tick_us"][-1] / rows["plant_compiled_us"][-1])
         rows["reference_over_compiled"].append(
             rows["plant_reference_us"][-1] / rows["plant_compiled_us"][-1])
         print(f"  repeat {r + 1}/{args.repeats}: {rows['realtime_factor'][-1]:.2f}x real time, "
-              f"tick {rows['tick_us'][-1]:.0f} us, plant {rows['plant_compiled_us'][-1]:.0f} us "
-              f"(reference {rows['plant_reference_us'][-1]:.0f} us), foreign load "
-              f"{100 * run.foreign:.0f} %", flush=True)
+              f"tick {rows['tick_us'][-1]:.0f} us ({rows['tick_cpu_us'][-1]:.0f} us CPU), plant "
+              f"{rows['plant_compiled_us'][-1]:.0f} us (reference "
+              f"{rows['plant_reference_us'][-1]:.0f} us), foreign load {100 * run.foreign:.0f} %",
+              flush=True)
     result = {name: _spread(values) for name, values in rows.items()}
     result["repeats"] = args.repeats
     result["simulated_s_per_run"] = simulated_s
@@ -183,9 +190,13 @@ def _bench(args, config) -> int:
     print(f"impact run (PP + MBFC, aluminum, {simulated_s:.2f} s simulated), median (min-max) "
           f"of {args.repeats}:")
     line("  real-time factor through the nodes", "realtime_factor", "x", fmt=".2f")
+    line("  the same on this process's CPU time", "cpu_time_factor", "x", fmt=".2f")
     line("  wall clock per tick (both nodes + plant)", "tick_us", " us", fmt=".0f")
-    line("  plant alone, compiled, per period", "plant_compiled_us", " us", fmt=".0f")
-    line("  plant alone, reference, per period", "plant_reference_us", " us", fmt=".0f")
+    line("  CPU time per tick", "tick_cpu_us", " us", fmt=".0f")
+    line("  plant alone, compiled, per period", "plant_compiled_us", " us", fmt=".1f")
+    line("  plant alone, compiled, CPU per period", "plant_compiled_cpu_us", " us", fmt=".1f")
+    line("  plant alone, reference, per period", "plant_reference_us", " us", fmt=".1f")
+    line("  plant alone, reference, CPU per period", "plant_reference_cpu_us", " us", fmt=".1f")
     line("  tick / compiled plant", "tick_over_plant", "x", fmt=".2f")
     line("  reference plant / compiled plant", "reference_over_compiled", "x", fmt=".2f")
     line("  foreign load during the runs", "run_foreign_load", " %", 100.0, ".0f")
