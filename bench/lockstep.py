@@ -18,9 +18,10 @@ Each repeat, interleaved so that the machine's load falls on all of them alike:
    (``/proc/stat``) minus this process's own CPU time, as a share of all cores.
 
 Printed: medians with the spread (min-max) over the repeats, and the ratios tick / plant and
-reference / compiled. Then, once: what the compiled plant costs before its first period in a
-fresh interpreter, cold (an empty numba cache: compilation) and warm (the cache filled), and
-the whole section 5 matrix (8 runs x 5 s) as ``python -m sim experiments`` runs it.
+reference / compiled (by wall clock and by CPU time). Then, once: the time from a fresh
+interpreter to a built plant and its first period, for the reference plant (no numba) and the
+compiled one, cold (an empty numba cache: compilation) and warm (the cache filled); and the
+whole section 5 matrix (8 runs x 5 s) as ``python -m sim experiments`` runs it.
 
 The gains are checked first (MBFC's ``K_v dt < lambda_min(M)``, exit 2 when refused), and a
 run that diverges (non-finite torque or state) ends the benchmark with exit 1: a speed figure
@@ -125,7 +126,7 @@ from common.model import load
 from sim.config import SlaveConfig, WallConfig
 from sim.plant import SlavePlant
 plant = SlavePlant(load("paper_2dof"), SlaveConfig(), WallConfig(), 1e-3,
-                   np.random.default_rng(0))
+                   np.random.default_rng(0), reference=REFERENCE)
 t1 = time.perf_counter()
 plant.step(np.zeros(2))
 print(t1 - t0, time.perf_counter() - t1)
@@ -133,13 +134,15 @@ print(t1 - t0, time.perf_counter() - t1)
 
 
 def _first_period_cost() -> dict:
-    """Seconds from a fresh interpreter to a built plant, and for its first period, with an
-    empty numba cache (cold: the kernels compile) and then with that cache (warm)."""
+    """Seconds from a fresh interpreter to a built plant, and for its first period: the
+    reference plant (no numba at all), then the compiled one with an empty numba cache (cold:
+    the kernels compile) and with that cache filled (warm)."""
     out = {}
     with tempfile.TemporaryDirectory() as cache:
         env = dict(os.environ, NUMBA_CACHE_DIR=cache)
-        for name in ("cold", "warm"):
-            result = subprocess.run([sys.executable, "-c", _FIRST_PERIOD], cwd=ROOT, env=env,
+        for name, reference in (("reference", True), ("cold", False), ("warm", False)):
+            code = f"REFERENCE = {reference}\n{_FIRST_PERIOD}"
+            result = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env,
                                     capture_output=True, text=True, timeout=600, check=True)
             build, first = (float(v) for v in result.stdout.split())
             out[name] = {"import_and_build_s": build, "first_period_s": first}
@@ -171,8 +174,12 @@ def _bench(args, config) -> int:
             rows[f"plant_{name}_cpu_us"].append(1e6 * alone.cpu_s / len(torques))
             rows[f"plant_{name}_foreign_load"].append(alone.foreign)
         rows["tick_over_plant"].append(rows["tick_us"][-1] / rows["plant_compiled_us"][-1])
+        rows["tick_over_plant_cpu"].append(
+            rows["tick_cpu_us"][-1] / rows["plant_compiled_cpu_us"][-1])
         rows["reference_over_compiled"].append(
             rows["plant_reference_us"][-1] / rows["plant_compiled_us"][-1])
+        rows["reference_over_compiled_cpu"].append(
+            rows["plant_reference_cpu_us"][-1] / rows["plant_compiled_cpu_us"][-1])
         print(f"  repeat {r + 1}/{args.repeats}: {rows['realtime_factor'][-1]:.2f}x real time, "
               f"tick {rows['tick_us'][-1]:.0f} us ({rows['tick_cpu_us'][-1]:.0f} us CPU), plant "
               f"{rows['plant_compiled_us'][-1]:.0f} us (reference "
@@ -197,8 +204,11 @@ def _bench(args, config) -> int:
     line("  plant alone, compiled, CPU per period", "plant_compiled_cpu_us", " us", fmt=".1f")
     line("  plant alone, reference, per period", "plant_reference_us", " us", fmt=".1f")
     line("  plant alone, reference, CPU per period", "plant_reference_cpu_us", " us", fmt=".1f")
-    line("  tick / compiled plant", "tick_over_plant", "x", fmt=".2f")
-    line("  reference plant / compiled plant", "reference_over_compiled", "x", fmt=".2f")
+    line("  tick / compiled plant, wall clock", "tick_over_plant", "x", fmt=".2f")
+    line("  tick / compiled plant, CPU time", "tick_over_plant_cpu", "x", fmt=".2f")
+    line("  reference / compiled plant, wall clock", "reference_over_compiled", "x", fmt=".2f")
+    line("  reference / compiled plant, CPU time", "reference_over_compiled_cpu", "x",
+         fmt=".2f")
     line("  foreign load during the runs", "run_foreign_load", " %", 100.0, ".0f")
     line("  foreign load, plant alone compiled", "plant_compiled_foreign_load", " %", 100.0,
          ".0f")
@@ -207,9 +217,12 @@ def _bench(args, config) -> int:
     if not args.no_first_period:
         first = _first_period_cost()
         result["first_period"] = first
+        labels = {"reference": "reference plant (no numba)",
+                  "cold": "compiled plant, empty numba cache",
+                  "warm": "compiled plant, numba cache filled"}
         for name, f in first.items():
-            print(f"fresh interpreter, {name} numba cache: {f['import_and_build_s']:.2f} s to a "
-                  f"built plant, {f['first_period_s']:.2f} s for its first period")
+            print(f"fresh interpreter, {labels[name]}: {f['import_and_build_s']:.2f} s to a "
+                  f"built plant, {1e3 * f['first_period_s']:.2f} ms for its first period")
     if not args.no_matrix:
         with Measured() as matrix:
             experiments.run_matrix(config, jobs=args.jobs)
