@@ -28,8 +28,8 @@ Each sub-step calls Pinocchio three times (``computeFrameJacobian``, ``crba``,
 ``nonLinearEffects``) and hands the arrays to one compiled kernel (:mod:`sim.plant_kernel`,
 numba) for the contact, the friction and the integration, for any robot the project loads.
 ``SlavePlant(..., reference=True)`` runs the same sub-step as plain Python instead: the
-reference the kernel is tested against (``tests/test_plant_kernel.py``), and about five times
-slower.
+reference the kernel is tested against (``tests/test_plant_kernel.py``), two to three times
+slower (``bench/lockstep.py`` measures both).
 
 Controllers see only :meth:`SlavePlant.read`: quantized encoders, a velocity estimated from them,
 and a biased, noisy, band-limited F/T sensor, in the sensor (tool) frame. Ground truth (true
