@@ -18,7 +18,9 @@ Each repeat, interleaved so that the machine's load falls on all of them alike:
    (``/proc/stat``) minus this process's own CPU time, as a share of all cores.
 
 Printed: medians with the spread (min-max) over the repeats, and the ratios tick / plant and
-reference / compiled (by wall clock and by CPU time). Then, once: the time from a fresh
+reference / compiled (by wall clock and by CPU time). Then, once: the plant's parts per
+period (the compiled and the reference step, and Pinocchio's calls alone: the floor of any
+kernel), minimum thread CPU time over 5 x 2000 periods; the time from a fresh
 interpreter to a built plant and its first period, for the reference plant (no numba) and the
 compiled one, cold (an empty numba cache: compilation) and warm (the cache filled); and the
 whole section 5 matrix (8 runs x 5 s) as ``python -m sim experiments`` runs it.
@@ -118,6 +120,41 @@ def _plant_alone(config, torques, reference: bool) -> Measured:
     return measured
 
 
+def _plant_parts(config) -> dict:
+    """Thread CPU time per period (us), the minimum of 5 x 2000 periods holding zero torque
+    at the start (joints held by stiction): the compiled plant, the reference, and
+    Pinocchio's three calls alone (``computeFrameJacobian``, ``crba``, ``nonLinearEffects``,
+    once per sub-step), the part of the period no kernel can take."""
+    import timeit
+
+    import pinocchio as pin
+
+    def build(reference):
+        return SlavePlant(load(config.slave.robot), config.slave,
+                          config.environment_presets[SPEC.environment], config.control.period,
+                          np.random.default_rng(0), reference=reference)
+
+    compiled, reference = build(False), build(True)
+    tau = np.zeros(compiled.n)
+    pm, pd, tool, q, v = compiled._pm, compiled._pd, compiled._tool, compiled.q, compiled.v
+    world_aligned, substeps = pin.LOCAL_WORLD_ALIGNED, config.slave.substeps
+
+    def pinocchio_alone():
+        for _ in range(substeps):
+            pin.computeFrameJacobian(pm, pd, q, tool, world_aligned)
+            pin.crba(pm, pd, q)
+            pin.nonLinearEffects(pm, pd, q, v)
+
+    def per_period(fn):
+        timer = timeit.Timer(fn, timer=time.thread_time)
+        return 1e6 * min(timer.repeat(number=2000, repeat=5)) / 2000
+
+    return {"compiled_step_us": per_period(lambda: compiled.step(tau)),
+            "reference_step_us": per_period(lambda: reference.step(tau)),
+            "pinocchio_calls_us": per_period(pinocchio_alone),
+            "sample_us": per_period(compiled.sample)}
+
+
 _FIRST_PERIOD = """
 import time
 t0 = time.perf_counter()
@@ -214,6 +251,12 @@ def _bench(args, config) -> int:
          ".0f")
     line("  foreign load, plant alone reference", "plant_reference_foreign_load", " %", 100.0,
          ".0f")
+    parts = _plant_parts(config)
+    result["plant_parts_min_us"] = parts
+    print(f"plant per period, minimum of 5 x 2000, thread CPU time: compiled step "
+          f"{parts['compiled_step_us']:.1f} us, reference step {parts['reference_step_us']:.1f} "
+          f"us, Pinocchio's calls alone {parts['pinocchio_calls_us']:.1f} us; sample "
+          f"{parts['sample_us']:.1f} us")
     if not args.no_first_period:
         first = _first_period_cost()
         result["first_period"] = first
