@@ -21,24 +21,28 @@ two arrays the plant allocates once (:func:`plant_array`, :func:`scalar_array`):
 - the scalar array: the constants ``dt``, the Stribeck velocity, the wall's ``x_wall``
   (``-inf`` in free space), ``k``, ``b``, Hunt-Crossley (1.0 or 0.0), the F/T filter's
   factor per sub-step and whether dot products fuse (:func:`numpy_dot_is_fused`), then what
-  a period accumulates: the wall's push along +x at the last
-  sub-step ``F_x`` (N), the energy into the wall ``e_env`` (J), and the F/T filter's x state
-  (N; it filters ``-F_x``).
+  a period accumulates: the wall's push along +x at the last sub-step ``F_x`` (N), the energy
+  into the wall ``e_env`` (J), and the F/T filter's x state (N; it filters ``-F_x``).
 
-The functions are compiled on first use with ``cache=True``: the machine code is kept in
-``__pycache__`` (or numba's user-wide cache when the package directory is read-only), so only
-the first run on a machine pays the compilation (a few seconds). :mod:`sim.plant` imports
-this module, and so numba, only when a plant is built.
+The kernels are compiled with ``cache=True``: the machine code is kept in ``__pycache__`` (or
+numba's user-wide cache when the package directory is read-only), so only the first run after
+an install or an edit of this file compiles them (about 4 s). :mod:`sim.plant` imports this
+module, and so numba, only when a plant is built, and calls the kernel once then, so that
+neither the compilation nor the cache load (about 0.5 s with numba's import) falls in a
+control period.
 """
 
 from __future__ import annotations
 
+import logging
 import math
 
 import numba
 import numpy as np
 from numba.core import types
 from numba.extending import intrinsic
+
+logger = logging.getLogger(__name__)
 
 __all__ = ["plant_array", "scalar_array", "rigid_substep", "compliant_substep",
            "friction_accelerations"]
@@ -69,8 +73,10 @@ def scalar_array() -> np.ndarray:
 def numpy_dot_is_fused() -> bool:
     """Whether numpy's dot of two short float vectors accumulates with fused multiply-adds
     here (OpenBLAS does on FMA-capable x86), checked on a pair where the two differ. The
-    kernels sum the tool's velocity ``J[0] . v`` the same way (``DOT_FUSED``), so they are
-    bit-identical to the reference, which uses ``J[0] @ v``, on any machine."""
+    kernels sum the tool's velocity ``J[0] . v`` the same way (``DOT_FUSED``), in order, as
+    OpenBLAS does below 16 terms, so they are bit-identical to the reference, which uses
+    ``J[0] @ v`` (for 1 and 2 joints; beyond, the reference's LAPACK solve differs in the
+    last digits anyway)."""
     e = 2.0 ** -30
     a, b = np.array([1.0, 1.0 + e]), np.array([-1.0, 1.0 - e])
     return float(a @ b) != 0.0  # fused: exactly -2**-60; unfused: 1 - 2**-60 rounds to 1
