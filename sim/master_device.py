@@ -102,21 +102,23 @@ class MasterDevice:
         if not intent:
             op.xd_ref = [0.0] * len(op.x_ref)
         x_ref, xd_ref = op.x_ref, op.xd_ref
+        k_h, b_h, b_d, coulomb = oc.stiffness, oc.damping, c.damping, c.coulomb
+        axes = range(len(x))
         for _ in range(self.substeps):
             if intent:
                 op.update_intent(self.t_intent, dt, slave_in_contact, -F_h[0])
                 self.t_intent += dt
-            for i in range(len(x)):
-                F_arm = oc.stiffness * (x_ref[i] - x[i]) + oc.damping * (xd_ref[i] - xd[i])
-                drive = F_arm + force[i] - c.damping * xd[i]
+            for i in axes:
+                F_arm = k_h * (x_ref[i] - x[i]) + b_h * (xd_ref[i] - xd[i])
+                drive = F_arm + force[i] - b_d * xd[i]
                 v = xd[i]
                 # Coulomb friction with stiction: a resting handle stays put under small forces.
                 if v != 0.0:
-                    acc = (drive - math.copysign(c.coulomb, v)) * inv_m
-                elif abs(drive) <= c.coulomb:
+                    acc = (drive - math.copysign(coulomb, v)) * inv_m
+                elif abs(drive) <= coulomb:
                     acc = 0.0
                 else:
-                    acc = (drive - math.copysign(c.coulomb, drive)) * inv_m
+                    acc = (drive - math.copysign(coulomb, drive)) * inv_m
                 v_new = v + dt * acc
                 if v * v_new < 0.0:
                     v_new = 0.0
