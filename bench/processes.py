@@ -1,122 +1,295 @@
-"""Master and slave processes over Zenoh on loopback: timing, latency, loss, compute per cycle.
+"""Master and slave processes over Zenoh against the floor, interleaved, over repeated runs.
 
-Runs ``python -m sim demo``'s two processes for ``--seconds`` (default 60) at 1 kHz: the
-operator drives the slave into the aluminum block and holds 4 N. From the two recordings:
+Each of ``--runs`` rounds runs, one after the other (alternating which goes first):
 
-- loop timing of each side: rate, start lateness p50/p99/max, cycles on time (< 500 us late),
-  missed deadlines, overruns (cycles that took longer than the period);
-- latency: RTT from the echo fields (p50/p99), one-way latency each way from the send
-  timestamps (both processes share this host's monotonic clock), messages lost in transit and
-  superseded (a newer one arrived before the loop polled);
-- slave compute per cycle, by phase: HAL read, kinematics + receive + supervisor + law, MBFC,
-  HAL write (the sim HAL integrates its 10 kHz plant here: on hardware this is the bus I/O),
-  encode + publish;
-- msgpack encode/decode cost of a 2-D state message, in-process.
+- the **floor** (``bench/floor.py``): two minimal Python processes exchanging a message of the
+  same size at 1 kHz over Zenoh, with the project's Zenoh settings, deadline loop and mailbox;
+- the **project**: ``python -m sim demo``'s two processes (``sim.demo.run_demo``): the
+  operator drives the slave into the aluminum block and holds 4 N.
 
-``--realtime`` runs both loops SCHED_FIFO (priority 50) pinned to CPUs 1 (slave) and 0 (master);
-it needs root or CAP_SYS_NICE.
+Each is measured for ``--seconds`` (the project from its engagement, the floor from its first
+message), with the same real-time settings (``--realtime``: SCHED_FIFO 50, mlockall, the slave
+pinned to CPU 1 and the master to CPU 0, applied before the Zenoh session opens). Per run:
+
+- slave deadlines met: the deadlines of the window (``seconds / period``, skipped ones
+  included) whose cycle started less than 500 us after them;
+- one-way latency master -> slave p50/p99, from the send timestamps (one host, one monotonic
+  clock): the project's includes the master's encoding, as a real message's does;
+- lost in transit, each direction: sequence numbers that never arrived (messages superseded
+  in the mailbox by a newer one are not lost);
+- slave compute per cycle p50: the whole step, its recording included (the recorder's time of
+  a cycle is measured at the start of the next), with and without the HAL's read and write
+  (the simulated plant's integration is in the write);
+- the foreign CPU load: the machine's busy time from ``/proc/stat`` less this benchmark's own
+  CPU time (``/proc/self/stat``: utime, stime, and cutime, cstime of its waited-for children),
+  as a share of all CPUs.
+
+It prints each figure's median and min-max over the runs, for the floor and the project, and
+the project/floor ratio of each round (median, min-max). Then, in-process, the msgpack cost of
+real messages (built from the last run's recording: its timestamps, stream ids, sequence
+numbers and floats), and the slave's compute by phase.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import subprocess
+import sys
+import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-from common.messages import Flags, MasterState, Mode, decode, encode, new_stream_id
-from sim.demo import run_demo
+from common.messages import Flags, MasterState, Mode, SlaveState, decode, encode, new_stream_id
+from sim.demo import free_port, run_demo, stop_processes
 from sim.experiments import json_safe
 
 PHASES = ("HAL read", "kinematics+receive+supervisor+law", "MBFC", "HAL write (sim plant)",
-          "encode+publish")
+          "accounting+encode+publish")
+LATE_S = 500e-6  # a deadline is met when its cycle starts less than this after it
+PERIOD_S = 1e-3
+FLOOR = Path(__file__).resolve().parent / "floor.py"
+REPO = Path(__file__).resolve().parent.parent
 
 
-def codec_cost(calls: int = 20000) -> dict:
-    msg = MasterState(stream_id=new_stream_id(), seq=1, t_ns=123456789, x=(0.1, -0.2),
-                      xdot=(0.01, 0.02), force=(1.5, -2.0),
-                      mode=Mode.ENGAGED, flags=Flags.DEADMAN | Flags.ENGAGE_REQUEST)
-    data = encode(msg)
-    enc, dec = np.empty(calls), np.empty(calls)
-    for i in range(calls):
-        t0 = time.perf_counter_ns()
-        encode(msg)
-        t1 = time.perf_counter_ns()
-        decode(data, MasterState)
-        t2 = time.perf_counter_ns()
-        enc[i], dec[i] = t1 - t0, t2 - t1
-    return {"bytes": len(data),
-            "encode_us": {"p50": float(np.median(enc) / 1e3),
-                          "p99": float(np.percentile(enc, 99) / 1e3)},
-            "decode_us": {"p50": float(np.median(dec) / 1e3),
-                          "p99": float(np.percentile(dec, 99) / 1e3)}}
+# -- CPU load ------------------------------------------------------------------------------------
+def _machine_ticks() -> tuple[int, int, int]:
+    """(busy, steal, total) clock ticks of all CPUs since boot, from /proc/stat."""
+    fields = [int(v) for v in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
+    user, nice, system, idle, iowait, irq, softirq, steal = fields[:8]
+    busy = user + nice + system + irq + softirq
+    return busy, steal, busy + idle + iowait + steal
+
+
+def _own_ticks() -> int:
+    """This process's CPU time and its waited-for children's, in clock ticks."""
+    stat = Path("/proc/self/stat").read_text()
+    fields = stat[stat.rindex(")") + 2:].split()  # after "pid (comm) "
+    utime, stime, cutime, cstime = (int(v) for v in fields[11:15])
+    return utime + stime + cutime + cstime
+
+
+class LoadMeter:
+    """Foreign CPU load over a stretch of time (module docstring)."""
+
+    def __enter__(self) -> LoadMeter:
+        self._machine, self._own = _machine_ticks(), _own_ticks()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        busy, steal, total = (b - a for a, b in zip(self._machine, _machine_ticks(), strict=True))
+        own = _own_ticks() - self._own
+        self.foreign = max(0, busy - own) / total if total else 0.0  # share of all CPUs
+        self.own = own / total if total else 0.0
+        self.steal = steal / total if total else 0.0
+
+
+# -- one run of each -----------------------------------------------------------------------------
+def rt_args(realtime: bool, cpu: int) -> list[str]:
+    if not realtime:
+        return []
+    return ["--realtime-priority", "50", "--cpu", str(cpu), "--lock-memory"]
+
+
+def deadlines(deadline_ns: np.ndarray, lateness_ns: np.ndarray, seconds: float) -> dict:
+    """Deadlines of the window from the first recorded one, and those met."""
+    t0 = deadline_ns[0]
+    window = (deadline_ns >= t0) & (deadline_ns < t0 + round(seconds * 1e9))
+    total = round(seconds / PERIOD_S)
+    met = int(np.count_nonzero(window & (lateness_ns < LATE_S * 1e9)))
+    return {"deadlines": total, "met": met, "missed": total - met, "window": window}
+
+
+def pct(values: np.ndarray, q: float) -> float:
+    return float(np.percentile(values, q)) if values.size else float("nan")
+
+
+def run_floor(seconds: float, realtime: bool) -> dict:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with tempfile.TemporaryDirectory(prefix="twoport-floor-") as tmp:
+        out = {side: Path(tmp) / f"{side}.npz" for side in ("slave", "master")}
+        procs = []
+        try:
+            for side, cpu in (("slave", 1), ("master", 0)):
+                procs.append(subprocess.Popen(
+                    [sys.executable, str(FLOOR), side, "--endpoint", endpoint, "--seconds",
+                     str(seconds), "--out", str(out[side]), *rt_args(realtime, cpu)],
+                    cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True))
+                if side == "slave":
+                    time.sleep(0.5)
+            for proc in procs:
+                _, err = proc.communicate(timeout=seconds + 90)
+                if proc.returncode != 0:
+                    raise RuntimeError(f"floor exited {proc.returncode}:\n{err[-2000:]}")
+        except BaseException:
+            stop_processes(procs)
+            raise
+        s, m = (dict(np.load(out[side])) for side in ("slave", "master"))
+    d = deadlines(s["deadline_ns"], s["lateness_ns"], seconds)
+    w = d.pop("window")
+    oneway = s["oneway_ns"][w]
+    oneway = oneway[oneway >= 0] / 1e3
+    step = s["step_ns"][w] / 1e3
+    return {**d, "oneway_p50_us": pct(oneway, 50), "oneway_p99_us": pct(oneway, 99),
+            "lost_m2s": int(s["lost"]), "lost_s2m": int(m["lost"]),
+            "compute_p50_us": pct(step, 50), "compute_no_hal_p50_us": pct(step, 50)}
+
+
+def run_project(seconds: float, realtime: bool, out: Path) -> dict:
+    summary = run_demo(seconds, out, extra_slave=rt_args(realtime, 1),
+                       extra_master=rt_args(realtime, 0))
+    s = dict(np.load(out / "slave.npz"))
+    t_engaged = s["t_ns"][np.flatnonzero(s["state"] == 1)[0]]
+    after = s["t_ns"] >= t_engaged
+    d = deadlines(s["t_ns"][after], s["lateness_ns"][after], seconds)
+    w = np.zeros_like(after)
+    w[after] = d.pop("window")
+    # the whole step of cycle i, its recording included, is recorded by cycle i + 1
+    step = np.full(s["t_ns"].shape, np.nan)
+    step[:-1] = s["prev_step_ns"][1:]
+    ok = w & np.isfinite(step)
+    phases = s["phase_ns"][ok] / 1e3
+    total = step[ok] / 1e3
+    no_hal = total - phases[:, 0] - phases[:, 3]
+    oneway = s["oneway_ns"][w]
+    oneway = oneway[oneway >= 0] / 1e3
+    msgs = summary["messages"]
+    return {**d, "oneway_p50_us": pct(oneway, 50), "oneway_p99_us": pct(oneway, 99),
+            "lost_m2s": int(msgs["slave_received"]["lost_in_transit"]),
+            "lost_s2m": int(msgs["master_received"]["lost_in_transit"]),
+            "compute_p50_us": pct(total, 50), "compute_no_hal_p50_us": pct(no_hal, 50),
+            "compute_p99_us": pct(total, 99),
+            "phases_p50_us": {name: pct(phases[:, i], 50) for i, name in enumerate(PHASES)},
+            "record_p50_us": pct(total - phases.sum(axis=1), 50),
+            "force_tracking_ratio": summary["force_tracking_ratio"]}
+
+
+# -- codec ---------------------------------------------------------------------------------------
+def real_messages(out: Path) -> tuple[MasterState, SlaveState]:
+    """A master and a slave message as the last run sent them, from its recordings."""
+    s, m = np.load(out / "slave.npz"), np.load(out / "master.npz")
+    i, j = int(np.flatnonzero(s["state"] == 1)[-1]), int(np.flatnonzero(m["mode"] == 1)[-1])
+    master = MasterState(
+        stream_id=new_stream_id(), seq=j, t_ns=int(m["t_ns"][j]),
+        x=tuple(m["x"][j].tolist()), xdot=tuple(m["xdot"][j].tolist()),
+        force=tuple(m["F_cm"][j].tolist()), mode=Mode.ENGAGED,
+        flags=Flags.DEADMAN | Flags.ENGAGE_REQUEST | Flags.TORQUE_ON,
+        echo_seq=int(m["peer_seq"][j]), echo_t_ns=int(s["t_ns"][i]), echo_hold_ns=412_345,
+        energy_out_J=float(m["coupling_port_J"][j]), energy_passed_J=float(m["coupling_J"][j]))
+    slave = SlaveState(
+        stream_id=new_stream_id(), seq=i, t_ns=int(s["t_ns"][i]),
+        x=tuple(s["x"][i].tolist()), xdot=tuple(s["xdot"][i].tolist()),
+        force=tuple(s["F_e"][i].tolist()), mode=Mode.ENGAGED, flags=Flags.TORQUE_ON,
+        echo_seq=int(s["peer_seq"][i]), echo_t_ns=int(m["t_ns"][j]), echo_hold_ns=387_211,
+        energy_out_J=float(s["coupling_port_J"][i]), energy_passed_J=float(s["coupling_J"][i]))
+    return master, slave
+
+
+def codec_cost(messages, calls: int = 20000) -> dict:
+    result = {}
+    for msg in messages:
+        data = encode(msg)
+        enc, dec = np.empty(calls), np.empty(calls)
+        for k in range(calls):
+            t0 = time.perf_counter_ns()
+            encode(msg)
+            t1 = time.perf_counter_ns()
+            decode(data, type(msg), dim=2)
+            t2 = time.perf_counter_ns()
+            enc[k], dec[k] = t1 - t0, t2 - t1
+        result[type(msg).__name__] = {
+            "bytes": len(data), "encode_p50_us": float(np.median(enc) / 1e3),
+            "decode_p50_us": float(np.median(dec) / 1e3)}
+    return result
+
+
+# -- report --------------------------------------------------------------------------------------
+METRICS = (  # key, label, format
+    ("met_pct", "slave deadlines met (%)", "{:.2f}"),
+    ("missed", "slave deadlines missed", "{:.0f}"),
+    ("oneway_p50_us", "one-way master->slave p50 (us)", "{:.0f}"),
+    ("oneway_p99_us", "one-way master->slave p99 (us)", "{:.0f}"),
+    ("lost_m2s", "lost in transit master->slave", "{:.0f}"),
+    ("lost_s2m", "lost in transit slave->master", "{:.0f}"),
+    ("compute_p50_us", "slave compute per cycle p50 (us)", "{:.0f}"),
+    ("compute_no_hal_p50_us", "  without the HAL (us)", "{:.0f}"),
+    ("foreign_load_pct", "foreign CPU load (% of all CPUs)", "{:.1f}"),
+)
+
+
+def spread(values, fmt: str) -> str:
+    v = np.asarray(values, dtype=float)
+    if not np.isfinite(v).any():
+        return "n/a"
+    v = v[np.isfinite(v)]
+    return f"{fmt.format(np.median(v))} ({fmt.format(v.min())}-{fmt.format(v.max())})"
+
+
+def ratios(project: list, floor: list) -> list[float]:
+    out = []
+    for p, f in zip(project, floor, strict=True):
+        out.append(p / f if f else (float("nan") if p else 1.0))
+    return out
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--seconds", type=float, default=60.0)
+    parser.add_argument("--runs", type=int, default=6, help="rounds of floor + project")
+    parser.add_argument("--seconds", type=float, default=20.0, help="measured time per run")
     parser.add_argument("--realtime", action="store_true",
-                        help="SCHED_FIFO 50 and CPU pinning for both loops")
+                        help="SCHED_FIFO 50, mlockall, slave on CPU 1 and master on CPU 0 "
+                        "(root or CAP_SYS_NICE)")
     parser.add_argument("--out", default="out/bench-processes")
     parser.add_argument("--json", help="also write the results to this file")
     args = parser.parse_args()
-    extra_s, extra_m = [], []
-    if args.realtime:
-        extra_s = ["--realtime-priority", "50", "--cpu", "1"]
-        extra_m = ["--realtime-priority", "50", "--cpu", "0"]
     out = Path(args.out)
-    summary = run_demo(args.seconds, out, extra_slave=extra_s, extra_master=extra_m)
-    slave = np.load(out / "slave.npz")
-    engaged = slave["state"] == 1
-    phases = slave["phase_ns"][engaged] / 1e3
-    compute = slave["compute_ns"][engaged] / 1e3
-    without_plant = compute - phases[:, 3]
-    result = {
-        "seconds": args.seconds,
-        "realtime": args.realtime,
-        "slave_loop": summary["slave_loop"],
-        "master_loop": summary["master_loop"],
-        "rtt_us": summary["rtt_us"],
-        "one_way_us": summary["one_way_us"],
-        "messages": summary["messages"],
-        "slave_compute_us": {
-            "total": {"p50": float(np.median(compute)), "p99": float(np.percentile(compute, 99))},
-            "without_sim_plant": {"p50": float(np.median(without_plant)),
-                                  "p99": float(np.percentile(without_plant, 99))},
-            "phases": {name: {"p50": float(np.median(phases[:, i])),
-                              "p99": float(np.percentile(phases[:, i], 99))}
-                       for i, name in enumerate(PHASES)},
-        },
-        "codec": codec_cost(),
-        "force_tracking_ratio": summary["force_tracking_ratio"],
-    }
-    for side in ("slave_loop", "master_loop"):
-        lp = result[side]
-        print(f"{side:<12} {lp['rate_hz']:.1f} Hz, lateness p50/p99/max {lp['lateness_p50_us']:.0f}"
-              f"/{lp['lateness_p99_us']:.0f}/{lp['lateness_max_us']:.0f} us, on time "
-              f"{100 * lp['on_time_fraction']:.2f} %, missed {lp['missed']}, "
-              f"overruns {lp['overruns']}")
-    for side, r in result["rtt_us"].items():
-        print(f"RTT seen by {side:<7} p50/p99 {r['p50']:.0f}/{r['p99']:.0f} us")
-    for way, r in result["one_way_us"].items():
-        print(f"one-way {way:<16} p50/p99 {r['p50']:.0f}/{r['p99']:.0f} us")
-    for side, c in result["messages"].items():
-        print(f"{side:<16} accepted {c['accepted']}, lost in transit {c['lost_in_transit']}, "
-              f"superseded {c['superseded']}, rejected {sum(c['rejected'].values())}")
-    sc = result["slave_compute_us"]
-    print(f"slave compute per engaged cycle p50/p99: {sc['total']['p50']:.0f}/"
-          f"{sc['total']['p99']:.0f} us; without the sim plant {sc['without_sim_plant']['p50']:.0f}"
-          f"/{sc['without_sim_plant']['p99']:.0f} us")
-    for name, p in sc["phases"].items():
-        print(f"  {name:<36} {p['p50']:7.1f} / {p['p99']:7.1f} us")
-    codec = result["codec"]
-    print(f"msgpack {codec['bytes']} B: encode p50 {codec['encode_us']['p50']:.1f} us, "
-          f"decode p50 {codec['decode_us']['p50']:.1f} us")
+    results: dict[str, list[dict]] = {"floor": [], "project": []}
+    for run in range(args.runs):
+        order = ("floor", "project") if run % 2 == 0 else ("project", "floor")
+        for what in order:
+            with LoadMeter() as load:
+                if what == "floor":
+                    r = run_floor(args.seconds, args.realtime)
+                else:
+                    r = run_project(args.seconds, args.realtime, out)
+            r["met_pct"] = 100.0 * r["met"] / r["deadlines"]
+            r["foreign_load_pct"] = 100.0 * load.foreign
+            r["steal_pct"] = 100.0 * load.steal
+            results[what].append(r)
+            print(f"run {run + 1}/{args.runs} {what:<7}: met {r['met_pct']:.2f} %, one-way p50 "
+                  f"{r['oneway_p50_us']:.0f} us, lost {r['lost_m2s']}/{r['lost_s2m']}, compute "
+                  f"p50 {r['compute_p50_us']:.0f} us ({r['compute_no_hal_p50_us']:.0f} without "
+                  f"the HAL), foreign load {r['foreign_load_pct']:.1f} %", flush=True)
+    mode = "realtime" if args.realtime else "plain"
+    print(f"\n{args.runs} rounds x {args.seconds:g} s, {mode}: median (min-max) over the runs")
+    print(f"{'metric':<36} {'floor':>22} {'project':>22} {'project/floor':>22}")
+    floor, project = results["floor"], results["project"]
+    for key, label, fmt in METRICS:
+        f = [r[key] for r in floor]
+        p = [r[key] for r in project]
+        ratio = "" if key == "foreign_load_pct" else spread(ratios(p, f), "{:.2f}")
+        print(f"{label:<36} {spread(f, fmt):>22} {spread(p, fmt):>22} {ratio:>22}")
+    missed_f, missed_p = ([r["missed"] for r in x] for x in (floor, project))
+    print(f"missed deadlines project/floor, all runs pooled: {sum(missed_p)}/{sum(missed_f)}")
+    print("\nslave compute by phase, p50 (us), median over the project runs:")
+    for name in PHASES:
+        print(f"  {name:<36} {np.median([r['phases_p50_us'][name] for r in project]):7.1f}")
+    print(f"  {'status + recording':<36} "
+          f"{np.median([r['record_p50_us'] for r in project]):7.1f}")
+    codec = codec_cost(real_messages(out))
+    for name, c in codec.items():
+        print(f"msgpack {name} {c['bytes']} B: encode+validate p50 {c['encode_p50_us']:.1f} us, "
+              f"decode+validate p50 {c['decode_p50_us']:.1f} us")
+    print(f"force tracking F_e/F_h, project runs: "
+          f"{spread([r['force_tracking_ratio'] for r in project], '{:.3f}')}")
     if args.json:
-        Path(args.json).write_text(json.dumps(json_safe(result), indent=2) + "\n")
+        Path(args.json).write_text(json.dumps(json_safe(
+            {"runs": args.runs, "seconds": args.seconds, "realtime": args.realtime,
+             "cpus": os.cpu_count(), "results": results, "codec": codec}), indent=2) + "\n")
     return 0
 
 

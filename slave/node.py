@@ -21,7 +21,8 @@ Each cycle, on its absolute deadline:
 
 With ``--record``, each cycle's compute time is split into phases (``phase_ns``): HAL read;
 kinematics, receive, supervisor and law; MBFC; HAL write (the sim HAL steps its plant here);
-encode and publish.
+accounting, encode and publish. ``prev_step_ns`` is the previous cycle's whole step, its status
+message and its recording included (what the loop's deadline sees).
 
 Engagement never makes the slave jump: the coupling origins are the two sides' poses at the
 moment of engaging, MBFC restarts at the robot's velocity, and the coupling gains ramp from 0
@@ -126,8 +127,9 @@ class SlaveNode(NodeBase):
                 "rtt_ns": (), "oneway_ns": (), "ramp": (), "x_m": (m,), "F_e_true": (3,),
                 "x_true": (3,), "slave_port_J": (), "environment_J": (),
                 "coupling_J": (), "coupling_pc_active": (),
-                "coupling_port_J": (),
+                "coupling_port_J": (), "prev_step_ns": (),
             })
+        self._prev_step_ns = -1  # the previous cycle's whole step, its recording included
 
     # -- start-up ---------------------------------------------------------------------------
     def start(self) -> None:
@@ -243,6 +245,7 @@ class SlaveNode(NodeBase):
             self.hal_errors += 1
             hal.fault(f"write failed: {exc}")
             sup.fault(t_start, f"HAL write failed: {exc}")
+        t_write = self.clock()
         # What went through the slave port: the applied torque less MBFC's velocity loop (the
         # model advances with it: anti-windup), or all of it without MBFC; nothing when the
         # coupling is off. Eq. 5 is accounted with that, in joint space (tau_d^T q' = F_d^T x').
@@ -261,7 +264,7 @@ class SlaveNode(NodeBase):
         tau = applied
 
         # publish
-        now = t_write = self.clock()
+        now = self.clock()
         echo_seq, echo_t, echo_hold = self.peer.echo(now)
         flags = Flags.TORQUE_ON if hal.state is LifecycleState.ACTIVE else Flags.NONE
         if sup.state is SupervisorState.FAULT:
@@ -295,8 +298,9 @@ class SlaveNode(NodeBase):
                 x_true=np.nan if truth is None else truth.tool_position,
                 slave_port_J=sup.slave_port.net, environment_J=sup.environment_port.net,
                 coupling_J=self.coupling.observed_J, coupling_pc_active=self.coupling.active,
-                coupling_port_J=self.coupling.port.net,
+                coupling_port_J=self.coupling.port.net, prev_step_ns=self._prev_step_ns,
             )
+            self._prev_step_ns = self.clock() - t_start
 
     # -- status --------------------------------------------------------------------------------
     def status(self) -> dict:
