@@ -107,9 +107,11 @@ def build_parser(side: str) -> argparse.ArgumentParser:
     parser.add_argument("--duration", type=cli.positive, metavar="S", help="stop after S seconds")
     parser.add_argument("--record", metavar="FILE", help="save per-cycle data (.npz) at exit")
     parser.add_argument("--realtime-priority", type=int, metavar="N",
-                        help="SCHED_FIFO priority (needs CAP_SYS_NICE; warns otherwise)")
+                        help="SCHED_FIFO priority of every thread of the process, Zenoh's "
+                        "included (needs CAP_SYS_NICE; warns otherwise)")
     parser.add_argument("--cpu", type=int, action="append", metavar="N",
-                        help="pin the loop to this CPU (repeatable)")
+                        help="pin the process (the loop and Zenoh's threads) to this CPU "
+                        "(repeatable)")
     parser.add_argument("--lock-memory", action="store_true", help="mlockall (needs privilege)")
     parser.add_argument("--spin-us", type=float, default=50.0, metavar="US",
                         help="busy-wait this long before each deadline (default: %(default)s; "
@@ -212,6 +214,14 @@ def _run(side, node_class, parser, args, phase) -> int:
     # CPython hands a contended GIL over only every switch interval (5 ms by default), so a
     # flood of samples could hold the loop off a whole deadline; 0.1 ms keeps the wait short.
     sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
+    # Before the Zenoh session opens: its threads inherit the policy, affinity and memory lock
+    # (the threads that exist already are set one by one), so none of the process's threads
+    # is left at normal priority on another CPU (common.rtloop.configure_realtime).
+    try:
+        configure_realtime(priority=args.realtime_priority, lock_memory=args.lock_memory,
+                           cpus=args.cpu)
+    except ValueError as exc:  # a priority out of range, no CPU
+        parser.error(str(exc))
     link = node = None
     try:
         try:
@@ -231,8 +241,6 @@ def _run(side, node_class, parser, args, phase) -> int:
         loop = RateLoop(node.step, config.control.period, history=2000,
                         spin_s=args.spin_us * 1e-6)
         node.loop = loop
-        configure_realtime(priority=args.realtime_priority, lock_memory=args.lock_memory,
-                           cpus=args.cpu)
         return _serve(side, config, args, hal, link, node, loop, settings, phase)
     finally:
         if node is None:  # the node's shutdown did not run: close what was opened

@@ -22,7 +22,10 @@ only reference cycles wait for these collections.
 
 Time is injected (``clock``, ``sleep``) so tests drive the loop with a fake clock.
 :func:`configure_realtime` optionally applies SCHED_FIFO, ``mlockall`` and CPU affinity to the
-calling thread, warning once and going on where it is not permitted.
+whole process, warning once and going on where it is not permitted. Call it before the process
+starts its other threads (before ``zenoh.open``): threads inherit their creator's policy and
+affinity, and the threads that exist already (the interpreter's, a maths library's) are set
+one by one, so no thread of the process is left at normal priority on another CPU.
 """
 
 from __future__ import annotations
@@ -46,6 +49,7 @@ __all__ = [
     "RateLoop",
     "RealtimeSetup",
     "configure_realtime",
+    "process_threads",
 ]
 
 StepFunction = Callable[[int, int], object]
@@ -317,17 +321,51 @@ def _mlockall() -> None:
         raise OSError(errno, os.strerror(errno))
 
 
+def process_threads() -> list[int]:
+    """The kernel thread ids of this process's threads, the calling thread first."""
+    own = threading.get_native_id()
+    try:
+        tids = sorted(int(name) for name in os.listdir("/proc/self/task"))
+    except OSError:  # no procfs: only the calling thread is known
+        return [own]
+    return [own] + [tid for tid in tids if tid != own]
+
+
+def _apply_to_threads(what: str, apply: Callable[[int], object], failures: list[str]) -> bool:
+    """``apply(tid)`` to the calling thread, then to the process's other threads. False (and a
+    failure noted) when it is refused for the calling thread; a thread that ended meanwhile is
+    skipped; a refusal for another thread is noted too."""
+    own, *others = process_threads()
+    try:
+        apply(own)
+    except OSError as exc:
+        failures.append(f"{what}: {exc.strerror or exc}")
+        return False
+    refused = 0
+    for tid in others:
+        try:
+            apply(tid)
+        except ProcessLookupError:
+            continue
+        except OSError:
+            refused += 1
+    if refused:
+        failures.append(f"{what}: refused for {refused} of the process's other threads")
+    return True
+
+
 def configure_realtime(
     priority: int | None = None,
     lock_memory: bool = False,
     cpus: Iterable[int] | None = None,
 ) -> RealtimeSetup:
-    """Apply the requested real-time settings to the calling thread (call it from the loop's).
+    """Apply the requested real-time settings to the whole process (module docstring): to every
+    thread it has now, and so, by inheritance, to every thread it starts later.
 
     Args:
         priority: SCHED_FIFO priority (1..99 on Linux); ``None`` leaves the policy alone.
         lock_memory: ``mlockall(MCL_CURRENT | MCL_FUTURE)`` so the loop never page-faults.
-        cpus: CPUs to pin the thread to; ``None`` leaves the affinity alone.
+        cpus: CPUs to pin the threads to; ``None`` leaves the affinity alone.
 
     Each setting is tried only when requested. A setting that is not permitted (no
     CAP_SYS_NICE / RLIMIT_RTPRIO, RLIMIT_MEMLOCK too small, ...) or not supported here is left
@@ -349,11 +387,11 @@ def configure_realtime(
             high = os.sched_get_priority_max(os.SCHED_FIFO)
             if not low <= priority <= high:
                 raise ValueError(f"SCHED_FIFO priority must be in {low}..{high}, got {priority}")
-            try:
-                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+            param = os.sched_param(priority)
+            if _apply_to_threads(f"SCHED_FIFO priority {priority}",
+                                 lambda tid: os.sched_setscheduler(tid, os.SCHED_FIFO, param),
+                                 failures):
                 applied_priority = priority
-            except OSError as exc:
-                failures.append(f"SCHED_FIFO priority {priority}: {exc.strerror or exc}")
 
     if lock_memory:
         try:
@@ -369,11 +407,9 @@ def configure_realtime(
         if not hasattr(os, "sched_setaffinity"):
             failures.append("CPU affinity: not supported on this platform")
         else:
-            try:
-                os.sched_setaffinity(0, requested)
+            if _apply_to_threads(f"CPU affinity {sorted(requested)}",
+                                 lambda tid: os.sched_setaffinity(tid, requested), failures):
                 applied_cpus = frozenset(os.sched_getaffinity(0))
-            except OSError as exc:
-                failures.append(f"CPU affinity {sorted(requested)}: {exc.strerror or exc}")
 
     if failures:
         logger.warning("real-time setup incomplete, running without: %s", "; ".join(failures))
