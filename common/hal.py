@@ -218,11 +218,12 @@ class Hal(ABC):
             self.counters.refused_writes += 1
             raise HalStateError(f"write() refused in state {self.state.name}: torque needs ACTIVE")
         tau = np.asarray(tau, dtype=float)
-        if tau.shape != (self.n,) or not np.all(np.isfinite(tau)):
+        if tau.shape != (self.n,) or not np.isfinite(tau).all():
             self.counters.rejected_commands += 1
             raise ValueError(f"torque command must be {self.n} finite values, got {tau!r}")
-        applied = np.clip(tau, -self.torque_limit, self.torque_limit)
-        if np.any(applied != tau):
+        limit = self.torque_limit
+        applied = np.minimum(np.maximum(tau, -limit), limit)  # np.clip, without its wrapper
+        if (applied != tau).any():
             self.counters.clipped_commands += 1
         self.counters.writes += 1
         delivered = self._write(t_ns, applied)

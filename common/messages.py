@@ -62,6 +62,7 @@ __all__ = [
     "MasterState",
     "SlaveState",
     "encode",
+    "StateEncoder",
     "decode",
     "round_trip_time_ns",
     "Freshness",
@@ -388,6 +389,44 @@ def encode(msg: StateMessage, *, limits: Limits = DEFAULT_LIMITS, dim: int | Non
         raise MessageError(Reason.TYPE, f"cannot encode {type(msg).__name__}: {exc}") from None
     _check_wire(wire, wire[1], limits, dim)
     return _packb(wire)
+
+
+class StateEncoder:
+    """One sender's encoder of its state messages, for the 1 kHz path.
+
+    :meth:`encode` gives the bytes :func:`encode` gives for the same message, checked exactly
+    as :func:`decode` checks it, without building a message object and with one msgpack packer
+    kept for the encoder's life (not thread-safe: one per sending thread). Vectors must be
+    tuples of Python floats (``tuple(array.tolist())``) and integers Python ints, as a node
+    has them; anything else is refused (:class:`MessageError`, ``Reason.TYPE``), not converted.
+
+    Raises:
+        ValueError: ``stream_id`` is not a valid stream id.
+    """
+
+    def __init__(self, kind: MessageKind | type[StateMessage], stream_id: int, *,
+                 limits: Limits = DEFAULT_LIMITS, dim: int | None = None) -> None:
+        if type(stream_id) is not int or not 1 <= stream_id <= _UINT64_MAX:
+            raise ValueError(f"stream_id must be an integer in 1..2**64-1, got {stream_id!r}")
+        self.kind = MessageKind(_to_kind(kind))
+        self.stream_id = stream_id
+        self.limits = limits
+        self.dim = dim
+        self._packer = msgpack.Packer(autoreset=True)
+
+    def encode(self, seq: int, t_ns: int, mode: Mode, flags: Flags, echo: tuple[int, int, int],
+               x: tuple[float, ...], xdot: tuple[float, ...], force: tuple[float, ...],
+               energy_out_J: float, energy_passed_J: float) -> bytes:
+        """The message with these fields (``echo``: ``(echo_seq, echo_t_ns, echo_hold_ns)``).
+
+        Raises:
+            MessageError: the message is not valid (NaN, too large, wrong lengths, types).
+        """
+        kind = self.kind.value
+        wire = (SCHEMA_VERSION, kind, self.stream_id, seq, t_ns, *echo, int(mode), int(flags),
+                x, xdot, force, energy_out_J, energy_passed_J)
+        _check_wire(wire, kind, self.limits, self.dim)
+        return self._packer.pack(wire)
 
 
 def _classify_unpack_failure(data: bytes | bytearray | memoryview) -> Reason:

@@ -42,7 +42,7 @@ from common.messages import (
     MessageError,
     Mode,
     SlaveState,
-    encode,
+    StateEncoder,
 )
 from common.node import NodeBase, PeerInput
 from common.passivity import CouplingPassivity
@@ -85,6 +85,9 @@ class MasterNode(NodeBase):
         # which with F_h ~= -F_cm is also the energy the operator puts in
         self.coupling = CouplingPassivity(config.passivity, self.dt, "master")
         self.seq = 0
+        self.encoder = StateEncoder(MasterState, self.stream_id, dim=self.m)
+        self._no_force = np.zeros(self.m)  # read-only: F_cm when the coupling is off
+        self._no_force.flags.writeable = False
         self.cycles = 0
         self.engagements = 0
         self.status_every = max(1, round(1.0 / (s.status_rate_hz * self.dt)))
@@ -154,7 +157,7 @@ class MasterNode(NodeBase):
                 self.mode = Mode.HOLD
                 logger.warning("decoupled: %s", why)
         self.decouple_reason = why
-        F_cm = np.zeros(self.m)
+        F_cm = self._no_force
         if self.mode is Mode.ENGAGED:
             ramp_s = self.config.supervisor.engage_ramp_s
             ramp = 1.0 if ramp_s <= 0 else min(1.0, (t_start - self.engaged_at_ns) / (ramp_s * 1e9))
@@ -165,22 +168,21 @@ class MasterNode(NodeBase):
             if hal.state is LifecycleState.ACTIVE:
                 F_cm = hal.write(t_start, F_cm)  # what the device applies (clipped)
             else:
-                F_cm = np.zeros(self.m)
+                F_cm = self._no_force
         except (HalError, ValueError) as exc:
             hal.fault(f"write failed: {exc}")
-            F_cm = np.zeros(self.m)
+            F_cm = self._no_force
         coupling.account_motion(F_cm, x_m)
         now = self.clock()
-        echo_seq, echo_t, echo_hold = peer.echo(now)
         flags = self._flags(t_start, deadman, fresh and slave.mode is Mode.ENGAGED)
-        out = MasterState(
-            stream_id=self.stream_id, seq=self.seq, t_ns=now, x=tuple(x_m.tolist()),
-            xdot=tuple(xd_m.tolist()), force=tuple(F_cm.tolist()), mode=self.mode, flags=flags,
-            echo_seq=echo_seq, echo_t_ns=echo_t, echo_hold_ns=echo_hold,
-            energy_out_J=coupling.port.out, energy_passed_J=coupling.passed_J,
-        )
         try:
-            self.link.publish_state(encode(out))
+            data = self.encoder.encode(
+                self.seq, now, self.mode, flags, peer.echo(now),
+                tuple(np.asarray(x_m, dtype=float).tolist()),  # the HAL's reading, as floats
+                tuple(np.asarray(xd_m, dtype=float).tolist()), tuple(F_cm.tolist()),
+                float(coupling.port.out),
+                float(coupling.passed_J))
+            self.link.publish_state(data)
         except MessageError as exc:
             logger.error("not publishing an invalid master state: %s", exc)
         self.seq += 1

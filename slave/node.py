@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 import time
 
 import msgpack
@@ -51,7 +52,7 @@ from common.messages import (
     MessageError,
     Mode,
     SlaveState,
-    encode,
+    StateEncoder,
 )
 from common.node import NodeBase, PeerInput
 from common.passivity import CouplingPassivity
@@ -91,7 +92,7 @@ class SlaveNode(NodeBase):
         self.model = robot_model.load(config.robot)
         if self.model.nv != hal.n:
             raise HalError(f"robot {config.robot} has {self.model.nv} joints, the HAL {hal.n}")
-        self.axes = list(config.task_axes)
+        self.axes = np.array(config.task_axes, dtype=np.intp)  # indexes a copy, never a view
         self.m = len(self.axes)
         _, self.half = make_law(config.law, self.gains)
         self.mbfc = None
@@ -106,6 +107,7 @@ class SlaveNode(NodeBase):
         self.peer = PeerInput(link, MasterState, self.m,
                               stream_window_ms=config.supervisor.stream_window_ms)
         self.seq = 0
+        self.encoder = StateEncoder(SlaveState, self.stream_id, dim=self.m)
         self.tare = np.zeros(3)
         self.offset = np.zeros(self.m)  # x_m0 - x_s0: the slave pose in the master's frame
         self.status_every = max(1, round(1.0 / (config.supervisor.status_rate_hz * self.dt)))
@@ -115,8 +117,10 @@ class SlaveNode(NodeBase):
         # applied it, MBFC's velocity loop excluded; zero while the coupling is off): what
         # eq. 5 integrates against q'
         self.port_torque = np.zeros(self.model.nv)
-        self._no_torque = np.zeros(self.model.nv)  # read-only: the port torque when none went
+        self._no_torque = np.zeros(self.model.nv)  # read-only: the torque when none goes
         self._no_torque.flags.writeable = False
+        self._no_force = np.zeros(self.m)  # read-only: F_cs when the coupling is off
+        self._no_force.flags.writeable = False
         self.recorder = None
         if record_capacity:
             n, m = self.model.nv, self.m
@@ -155,8 +159,8 @@ class SlaveNode(NodeBase):
             return
         t_read = self.clock()
         q, v = r.q, r.v
-        if not (np.all(np.isfinite(q)) and np.all(np.isfinite(v))
-                and np.all(np.isfinite(r.wrench_sensor))):
+        if not (np.isfinite(q).all() and np.isfinite(v).all()
+                and np.isfinite(r.wrench_sensor).all()):
             # no valid sample yet (a device has not answered): never control on it
             if hal.state is LifecycleState.ACTIVE:
                 hal.fault("joint or force readings missing")
@@ -175,13 +179,12 @@ class SlaveNode(NodeBase):
         if master is None:
             view = MasterView(conflict=peer.conflict(t_start))
         else:
-            xdot = master.xdot
             view = MasterView(
                 age_ns=t_start - peer.newest_t_receive_ns,
                 round_trip_age_ns=peer.round_trip_age_ns(t_start),
                 delay_excess_ns=peer.delay_excess,
                 live_flags=master.flags & LIVE_FLAGS == LIVE_FLAGS,
-                speed=float(np.sqrt(np.dot(xdot, xdot))),
+                speed=math.hypot(*master.xdot),  # validated floats: finite, bounded
                 releases=peer.receiver.released, stream_id=peer.receiver.stream_id,
                 conflict=peer.conflict(t_start))
         before = sup.state
@@ -202,8 +205,8 @@ class SlaveNode(NodeBase):
         if master is not None and coupling.engaged:
             coupling.observe(master.energy_passed_J)
 
-        tau = np.zeros(self.model.nv)
-        F_cs = np.zeros(self.m)
+        tau = self._no_torque
+        F_cs = self._no_force
         ramp = 0.0
         t_law = t_mbfc = self.clock()
         if state is SupervisorState.ENGAGED:
@@ -220,17 +223,17 @@ class SlaveNode(NodeBase):
             tau = -self.config.supervisor.hold_damping * v
 
         torque_on = state in (SupervisorState.ENGAGED, SupervisorState.HOLD)
-        if torque_on and not np.all(np.isfinite(tau)):
+        if torque_on and not np.isfinite(tau).all():
             reason = (f"non-finite joint torque {tau.tolist()} (state {state.value}): the "
                       f"controller diverged; MBFC needs K_v*dt below the smallest eigenvalue "
                       f"of M(q) (kv={self.config.control.kv:g}, dt={self.dt:g} s)")
             hal.fault(reason)
             sup.fault(t_start, reason)
-            tau = np.zeros(self.model.nv)
+            tau = self._no_torque
             torque_on = False
         # The one clip: the HAL's, which returns what the actuators will apply (after their
         # quantization); gravity rides on top of the command and is taken off again.
-        applied = np.zeros(self.model.nv)
+        applied = self._no_torque
         written = False
         try:
             if torque_on and hal.state is LifecycleState.INACTIVE:
@@ -265,18 +268,15 @@ class SlaveNode(NodeBase):
 
         # publish
         now = self.clock()
-        echo_seq, echo_t, echo_hold = self.peer.echo(now)
         flags = Flags.TORQUE_ON if hal.state is LifecycleState.ACTIVE else Flags.NONE
         if sup.state is SupervisorState.FAULT:
             flags |= Flags.FAULT
-        out = SlaveState(
-            stream_id=self.stream_id, seq=self.seq, t_ns=now, x=tuple((x_s + self.offset).tolist()),
-            xdot=tuple(xd_s.tolist()), force=tuple(F_e.tolist()), mode=_MODE[sup.state],
-            flags=flags, echo_seq=echo_seq, echo_t_ns=echo_t, echo_hold_ns=echo_hold,
-            energy_out_J=coupling.port.out, energy_passed_J=coupling.passed_J,
-        )
         try:
-            self.link.publish_state(encode(out))
+            data = self.encoder.encode(
+                self.seq, now, _MODE[sup.state], flags, self.peer.echo(now),
+                tuple((x_s + self.offset).tolist()), tuple(xd_s.tolist()), tuple(F_e.tolist()),
+                float(coupling.port.out), float(coupling.passed_J))
+            self.link.publish_state(data)
         except MessageError as exc:  # our own state out of the wire limits: never send it
             logger.error("not publishing an invalid slave state: %s", exc)
         t_publish = self.clock()
