@@ -20,7 +20,8 @@ Run by ``bench/processes.py``; on its own::
     python bench/floor.py slave --endpoint tcp/127.0.0.1:7461 --seconds 5 --out s.npz &
     python bench/floor.py master --endpoint tcp/127.0.0.1:7461 --seconds 5 --out m.npz
 
-Each side measures ``--seconds`` from the first peer message it receives, then saves, per cycle:
+Each side measures ``--seconds`` from :data:`WARMUP_S` after the first peer message it receives
+(deadlines, latency and messages lost in transit), then saves, per cycle:
 its deadline, start lateness and step time, and the one-way latency of the peer message taken
 (-1 when none was new), with the counters (received, lost in transit, superseded).
 """
@@ -60,6 +61,7 @@ def state_message_bytes() -> int:
 
 MESSAGE_BYTES = state_message_bytes()
 
+WARMUP_S = 1.0  # from the first peer message to the measured window: the link's start-up
 HEADER = struct.Struct("<QQ")  # seq, send time (monotonic ns)
 KEYS = {Side.MASTER: "floor/master/state", Side.SLAVE: "floor/slave/state"}
 
@@ -92,10 +94,20 @@ class FloorNode:
         t_rx = time.monotonic_ns()
         data = sample.payload.to_bytes()
         seq = HEADER.unpack_from(data)[0]  # lost in transit: gaps among the samples received
-        if self.peer_seq >= 0:
+        if self.peer_seq >= 0 and self.measuring(t_rx):
             self.lost += max(0, seq - self.peer_seq - 1)
         self.peer_seq = seq
         self.mailbox.put(data, t_rx)
+
+    def measuring(self, t_ns: int) -> bool:
+        """Whether ``t_ns`` is in the measured window: ``seconds`` from ``WARMUP_S`` after the
+        first peer message (the messages of the link's first moments are not counted, as the
+        nodes' are not: they take none before their loop starts)."""
+        first = self.first_rx_ns
+        if first is None:
+            return False
+        start = first + round(WARMUP_S * 1e9)
+        return start <= t_ns < start + round(self.seconds * 1e9)
 
     def step(self, _cycle: int, t_deadline_ns: int) -> None:
         t_start = time.monotonic_ns()
@@ -112,9 +124,10 @@ class FloorNode:
         self.seq += 1
         if self.first_rx_ns is None or self.done:
             return
-        if t_deadline_ns - self.first_rx_ns >= self.seconds * 1e9:
-            self.done = True
-            self.loop.stop()
+        if not self.measuring(t_deadline_ns):
+            if t_deadline_ns > self.first_rx_ns + round(WARMUP_S * 1e9):  # the window is over
+                self.done = True
+                self.loop.stop()
             return
         i = self.n
         if i < self.deadline_ns.size:
@@ -155,7 +168,7 @@ def main(argv: list[str] | None = None) -> int:
         node.loop = loop
         print(f"floor {side.value} up", flush=True)
         # a backstop: a peer that never comes must not leave the process running
-        stats = loop.run(duration_s=args.seconds + 60.0)
+        stats = loop.run(duration_s=args.seconds + WARMUP_S + 60.0)
         # the peer measures for as long: keep answering it until it has its window too
         linger = RateLoop(node.step, 0.001, history=2000, spin_s=args.spin_us * 1e-6)
         node.loop = linger
