@@ -121,9 +121,18 @@ def test_loop_closes_and_force_feedback_reaches_the_master(endpoint, tmp_path, p
     assert np.median(md["F_cm"][in_contact, 0]) > 1.0  # N, along +x: felt by the operator
 
 
+def realtime(cpu: int) -> list[str]:
+    """As root, the process at SCHED_FIFO on its own CPU (as the deploy units run it), so the
+    load of whatever else this shared machine runs does not decide the test; no flags
+    otherwise."""
+    return ["--realtime-priority", "40", "--cpu", str(cpu)] if os.geteuid() == 0 else []
+
+
 def test_killed_master_gives_hold_then_torque_off_and_restart_reengages_without_jump(
         endpoint, tmp_path, procs):
-    s = slave(endpoint, tmp_path, procs)
+    # the slave's timing is what is asserted (torque off 200 ms after the last message): it
+    # runs real-time, as deployed, so a loaded machine does not stall its loop
+    s = slave(endpoint, tmp_path, procs, *realtime(1))
     m = master(endpoint, tmp_path, procs)
     assert wait_until(lambda: log_has(s, "-> engaged"), 30.0), s.log.read_text()
     time.sleep(0.8)

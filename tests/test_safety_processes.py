@@ -10,7 +10,6 @@ safety bounds (a shared, noisy 2-core machine), not benchmarks; ``bench/safety.p
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import subprocess
 import sys
@@ -32,6 +31,7 @@ from tests.test_processes import (
     endpoint,
     master,
     procs,
+    realtime,
     slave,
     wait_until,
 )
@@ -43,12 +43,6 @@ def state_at(d: dict, seq_at_least: int) -> tuple[int, int]:
     """(state, t_ns) of the first slave cycle that had taken master seq >= ``seq_at_least``."""
     i = int(np.flatnonzero(d["peer_seq"] >= seq_at_least)[0])
     return int(d["state"][i]), int(d["t_ns"][i])
-
-
-def realtime(cpu: int) -> list[str]:
-    """As root, the loop at SCHED_FIFO on its own CPU (as the deploy units run it), so the load
-    of whatever else this shared machine runs does not decide the test; no flags otherwise."""
-    return ["--realtime-priority", "40", "--cpu", str(cpu)] if os.geteuid() == 0 else []
 
 
 def test_deadman_engagement_needs_both_flags_a_fresh_press_and_a_handle_at_rest(
