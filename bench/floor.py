@@ -12,9 +12,8 @@ message of a real state message's size (:data:`MESSAGE_BYTES`, an encoded 2-D
 ``SlaveState``). The message carries its sequence number and send time (the first
 16 bytes), nothing is validated or decoded beyond that.
 
-Real-time settings are applied as the nodes apply them (``common.process``: every thread one
-priority below the loop's before the session opens, so Zenoh's threads inherit it, then the
-loop's thread at its own).
+Real-time settings are applied as the nodes apply them (``common.rtloop.configure_realtime``,
+before the session opens, so Zenoh's threads inherit them).
 
 Run by ``bench/processes.py``; on its own::
 
@@ -40,7 +39,7 @@ import zenoh
 
 from common.messages import Flags, Mode, SlaveState, encode, new_stream_id
 from common.process import GIL_SWITCH_INTERVAL_S
-from common.rtloop import RateLoop, configure_realtime, helper_priority
+from common.rtloop import RateLoop, configure_realtime
 from common.transport import Side, ZenohSettings, _Mailbox
 
 logger = logging.getLogger(__name__)
@@ -159,12 +158,9 @@ def main(argv: list[str] | None = None) -> int:
     connect = (args.endpoint,) if side is Side.MASTER else ()
     settings = ZenohSettings.for_side(side, listen=listen, connect=connect)
     sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
-    priority = args.realtime_priority  # as common.process applies it
-    configure_realtime(priority=None if priority is None else helper_priority(priority),
-                       lock_memory=args.lock_memory, cpus=args.cpu)
+    configure_realtime(priority=args.realtime_priority, lock_memory=args.lock_memory,
+                       cpus=args.cpu)
     session = zenoh.open(settings.to_config())
-    if priority is not None:
-        configure_realtime(priority=priority, whole_process=False)
     try:
         node = FloorNode(side, session, capacity=int(args.seconds * 1000) + 2000)
         node.seconds = args.seconds

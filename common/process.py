@@ -26,7 +26,7 @@ import msgpack
 from common import cli
 from common import hal as hal_registry
 from common.config import ConfigError, load_node_config
-from common.rtloop import RateLoop, configure_realtime, helper_priority
+from common.rtloop import RateLoop, configure_realtime
 from common.transport import ConfigError as TransportConfigError  # noqa: I001
 from common.transport import Link, Side, TransportError, ZenohSettings, add_zenoh_arguments
 
@@ -107,8 +107,8 @@ def build_parser(side: str) -> argparse.ArgumentParser:
     parser.add_argument("--duration", type=cli.positive, metavar="S", help="stop after S seconds")
     parser.add_argument("--record", metavar="FILE", help="save per-cycle data (.npz) at exit")
     parser.add_argument("--realtime-priority", type=int, metavar="N",
-                        help="SCHED_FIFO priority of the loop; the process's other threads, "
-                        "Zenoh's included, get one below (needs CAP_SYS_NICE; warns otherwise)")
+                        help="SCHED_FIFO priority of every thread of the process, Zenoh's "
+                        "included (needs CAP_SYS_NICE; warns otherwise)")
     parser.add_argument("--cpu", type=int, action="append", metavar="N",
                         help="pin the process (the loop and Zenoh's threads) to this CPU "
                         "(repeatable)")
@@ -216,13 +216,10 @@ def _run(side, node_class, parser, args, phase) -> int:
     sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
     # Before the Zenoh session opens: its threads inherit the policy, affinity and memory lock
     # (the threads that exist already are set one by one), so none of the process's threads
-    # is left at normal priority on another CPU (common.rtloop.configure_realtime). They get
-    # one priority below the loop's, which raises its own thread above them once the session
-    # is open: Zenoh's threads run ahead of every ordinary task, never ahead of the loop.
-    priority = args.realtime_priority
+    # is left at normal priority on another CPU (common.rtloop.configure_realtime).
     try:
-        configure_realtime(priority=None if priority is None else helper_priority(priority),
-                           lock_memory=args.lock_memory, cpus=args.cpu)
+        configure_realtime(priority=args.realtime_priority, lock_memory=args.lock_memory,
+                           cpus=args.cpu)
     except ValueError as exc:  # a priority out of range, no CPU
         parser.error(str(exc))
     link = node = None
@@ -232,8 +229,6 @@ def _run(side, node_class, parser, args, phase) -> int:
         except (TransportError, TransportConfigError) as exc:
             print(f"error: {exc}", file=sys.stderr)
             return 2
-        if priority is not None:  # the loop's thread, above Zenoh's
-            configure_realtime(priority=priority, whole_process=False)
         capacity = 0
         if args.record:
             capacity = int((args.duration or 600.0) / config.control.period) + 1000

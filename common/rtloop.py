@@ -25,9 +25,7 @@ Time is injected (``clock``, ``sleep``) so tests drive the loop with a fake cloc
 whole process, warning once and going on where it is not permitted. Call it before the process
 starts its other threads (before ``zenoh.open``): threads inherit their creator's policy and
 affinity, and the threads that exist already (the interpreter's, a maths library's) are set
-one by one, so no thread of the process is left at normal priority on another CPU. The nodes
-give the process's threads :func:`helper_priority`, one below the loop's, then raise the loop's
-thread to its own once the session is open.
+one by one, so no thread of the process is left at normal priority on another CPU.
 """
 
 from __future__ import annotations
@@ -51,7 +49,6 @@ __all__ = [
     "RateLoop",
     "RealtimeSetup",
     "configure_realtime",
-    "helper_priority",
     "process_threads",
 ]
 
@@ -334,27 +331,11 @@ def process_threads() -> list[int]:
     return [own] + [tid for tid in tids if tid != own]
 
 
-def helper_priority(loop_priority: int) -> int:
-    """The SCHED_FIFO priority of a real-time process's other threads (Zenoh's): one below its
-    loop's, so they run ahead of every ordinary task but never hold the loop off its CPU (a
-    flood of samples keeps a receiving thread busy), and the loop preempts them at its
-    deadline. The lowest FIFO priority when the loop has it.
-
-    Raises:
-        ValueError: ``loop_priority`` is outside the SCHED_FIFO range.
-    """
-    low, high = os.sched_get_priority_min(os.SCHED_FIFO), os.sched_get_priority_max(os.SCHED_FIFO)
-    if not low <= loop_priority <= high:
-        raise ValueError(f"SCHED_FIFO priority must be in {low}..{high}, got {loop_priority}")
-    return max(low, loop_priority - 1)
-
-
-def _apply_to_threads(what: str, apply: Callable[[int], object], failures: list[str],
-                      whole_process: bool = True) -> bool:
+def _apply_to_threads(what: str, apply: Callable[[int], object], failures: list[str]) -> bool:
     """``apply(tid)`` to the calling thread, then to the process's other threads. False (and a
     failure noted) when it is refused for the calling thread; a thread that ended meanwhile is
     skipped; a refusal for another thread is noted too."""
-    own, *others = process_threads() if whole_process else [threading.get_native_id()]
+    own, *others = process_threads()
     try:
         apply(own)
     except OSError as exc:
@@ -377,13 +358,9 @@ def configure_realtime(
     priority: int | None = None,
     lock_memory: bool = False,
     cpus: Iterable[int] | None = None,
-    *,
-    whole_process: bool = True,
 ) -> RealtimeSetup:
     """Apply the requested real-time settings to the whole process (module docstring): to every
-    thread it has now, and so, by inheritance, to every thread it starts later. With
-    ``whole_process=False``, to the calling thread only (a loop raising itself above the
-    process's other threads, :func:`helper_priority`).
+    thread it has now, and so, by inheritance, to every thread it starts later.
 
     Args:
         priority: SCHED_FIFO priority (1..99 on Linux); ``None`` leaves the policy alone.
@@ -413,7 +390,7 @@ def configure_realtime(
             param = os.sched_param(priority)
             if _apply_to_threads(f"SCHED_FIFO priority {priority}",
                                  lambda tid: os.sched_setscheduler(tid, os.SCHED_FIFO, param),
-                                 failures, whole_process):
+                                 failures):
                 applied_priority = priority
 
     if lock_memory:
@@ -431,8 +408,7 @@ def configure_realtime(
             failures.append("CPU affinity: not supported on this platform")
         else:
             if _apply_to_threads(f"CPU affinity {sorted(requested)}",
-                                 lambda tid: os.sched_setaffinity(tid, requested), failures,
-                                 whole_process):
+                                 lambda tid: os.sched_setaffinity(tid, requested), failures):
                 applied_cpus = frozenset(os.sched_getaffinity(0))
 
     if failures:

@@ -1,7 +1,6 @@
 """Real-time settings cover the whole process: every thread of a running slave and master,
-Zenoh's included, is SCHED_FIFO on the ``--cpu`` given, with the memory locked
-(``common.rtloop.configure_realtime``, applied before the Zenoh session opens): the loop's
-thread (the main thread) at ``--realtime-priority``, every other one a priority below it.
+Zenoh's included, is SCHED_FIFO at ``--realtime-priority`` on the ``--cpu`` given, with the
+memory locked (``common.rtloop.configure_realtime``, applied before the Zenoh session opens).
 
 Needs root (or CAP_SYS_NICE and an unlimited RLIMIT_MEMLOCK): skipped otherwise.
 """
@@ -48,11 +47,9 @@ def check_whole_process(pid: int, cpu: int) -> None:
         except ProcessLookupError:  # a thread that ended meanwhile
             continue
         comm = Path(f"/proc/{pid}/task/{tid}/comm").read_text().strip()
-        expected = PRIORITY if tid == pid else PRIORITY - 1  # the loop above Zenoh's threads
-        if policy != os.SCHED_FIFO or priority != expected or cpus != {cpu}:
+        if policy != os.SCHED_FIFO or priority != PRIORITY or cpus != {cpu}:
             wrong.append((tid, comm, policy, priority, sorted(cpus)))
-    assert not wrong, f"threads not SCHED_FIFO (loop {PRIORITY}, others {PRIORITY - 1}) " \
-        f"on CPU {cpu}: {wrong}"
+    assert not wrong, f"threads not SCHED_FIFO {PRIORITY} on CPU {cpu}: {wrong}"
     assert locked_kib(pid) > 10_000  # mlockall: the interpreter, numpy, Pinocchio, Zenoh
 
 
