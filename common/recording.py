@@ -135,7 +135,9 @@ def slave_topics(n: int, m: int) -> tuple[Topic, ...]:
             _f("rtt_ns", "ns", "round-trip time of the message taken this cycle (-1: none)",
                kind="integer"),
             _f("oneway_ns", "ns", "its one-way delay, same-host clocks only (-1: none)",
-               kind="integer"))),
+               kind="integer"),
+            _f("prev_step_ns", "ns", "the previous cycle's whole step, its recording and status "
+               "included (-1: none)", kind="integer"))),
         Topic("status", "the node's status message (also published on Zenoh)", per_cycle=False),
     )
 

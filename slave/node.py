@@ -21,7 +21,8 @@ Each cycle, on its absolute deadline:
 
 With ``--record``, each cycle's compute time is split into phases (``phase_ns``): HAL read;
 kinematics, receive, supervisor and law; MBFC; HAL write (the sim HAL steps its plant here);
-encode and publish.
+accounting, encode and publish. ``prev_step_ns`` is the previous cycle's whole step, its status
+message and its recording included (what the loop's deadline sees).
 
 Engagement never makes the slave jump: the coupling origins are the two sides' poses at the
 moment of engaging, MBFC restarts at the robot's velocity, and the coupling gains ramp from 0
@@ -33,6 +34,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 import time
 
 import msgpack
@@ -51,7 +53,7 @@ from common.messages import (
     MessageError,
     Mode,
     SlaveState,
-    encode,
+    StateEncoder,
 )
 from common.node import NodeBase, PeerInput
 from common.passivity import CouplingPassivity
@@ -88,7 +90,7 @@ class SlaveNode(NodeBase):
         self.model = robot_model.load(config.robot)
         if self.model.nv != hal.n:
             raise HalError(f"robot {config.robot} has {self.model.nv} joints, the HAL {hal.n}")
-        self.axes = list(config.task_axes)
+        self.axes = np.array(config.task_axes, dtype=np.intp)  # indexes a copy, never a view
         self.m = len(self.axes)
         _, self.half = make_law(config.law, self.gains)
         self.mbfc = None
@@ -103,6 +105,7 @@ class SlaveNode(NodeBase):
         self.peer = PeerInput(link, MasterState, self.m,
                               stream_window_ms=config.supervisor.stream_window_ms)
         self.seq = 0
+        self.encoder = StateEncoder(SlaveState, self.stream_id, dim=self.m)
         self.tare = np.zeros(3)
         self.offset = np.zeros(self.m)  # x_m0 - x_s0: the slave pose in the master's frame
         self.status_every = max(1, round(1.0 / (config.supervisor.status_rate_hz * self.dt)))
@@ -112,12 +115,15 @@ class SlaveNode(NodeBase):
         # applied it, MBFC's velocity loop excluded; zero while the coupling is off): what
         # eq. 5 integrates against q'
         self.port_torque = np.zeros(self.model.nv)
-        self._no_torque = np.zeros(self.model.nv)  # read-only: the port torque when none went
+        self._no_torque = np.zeros(self.model.nv)  # read-only: the torque when none goes
         self._no_torque.flags.writeable = False
+        self._no_force = np.zeros(self.m)  # read-only: F_cs when the coupling is off
+        self._no_force.flags.writeable = False
         # what a recording of this node holds; a common.recording.Recording set here gets
         # each cycle's numbers (one call, a hand-over to its writer thread)
         self.record_topics = recording.slave_topics(self.model.nv, self.m)
         self.recorder: recording.Recording | None = None
+        self._prev_step_ns = -1  # the previous cycle's whole step, its recording included
 
     # -- start-up ---------------------------------------------------------------------------
     def start(self) -> None:
@@ -143,8 +149,8 @@ class SlaveNode(NodeBase):
             return
         t_read = self.clock()
         q, v = r.q, r.v
-        if not (np.all(np.isfinite(q)) and np.all(np.isfinite(v))
-                and np.all(np.isfinite(r.wrench_sensor))):
+        if not (np.isfinite(q).all() and np.isfinite(v).all()
+                and np.isfinite(r.wrench_sensor).all()):
             # no valid sample yet (a device has not answered): never control on it
             if hal.state is LifecycleState.ACTIVE:
                 hal.fault("joint or force readings missing")
@@ -163,13 +169,12 @@ class SlaveNode(NodeBase):
         if master is None:
             view = MasterView(conflict=peer.conflict(t_start))
         else:
-            xdot = master.xdot
             view = MasterView(
                 age_ns=t_start - peer.newest_t_receive_ns,
                 round_trip_age_ns=peer.round_trip_age_ns(t_start),
                 delay_excess_ns=peer.delay_excess,
                 live_flags=master.flags & LIVE_FLAGS == LIVE_FLAGS,
-                speed=float(np.sqrt(np.dot(xdot, xdot))),
+                speed=math.hypot(*master.xdot),  # validated floats: finite, bounded
                 releases=peer.receiver.released, stream_id=peer.receiver.stream_id,
                 conflict=peer.conflict(t_start))
         before = sup.state
@@ -190,8 +195,8 @@ class SlaveNode(NodeBase):
         if master is not None and coupling.engaged:
             coupling.observe(master.energy_passed_J)
 
-        tau = np.zeros(self.model.nv)
-        F_cs = np.zeros(self.m)
+        tau = self._no_torque
+        F_cs = self._no_force
         ramp = 0.0
         t_law = t_mbfc = self.clock()
         if state is SupervisorState.ENGAGED:
@@ -208,17 +213,17 @@ class SlaveNode(NodeBase):
             tau = -self.config.supervisor.hold_damping * v
 
         torque_on = state in (SupervisorState.ENGAGED, SupervisorState.HOLD)
-        if torque_on and not np.all(np.isfinite(tau)):
+        if torque_on and not np.isfinite(tau).all():
             reason = (f"non-finite joint torque {tau.tolist()} (state {state.value}): the "
                       f"controller diverged; MBFC needs K_v*dt below the smallest eigenvalue "
                       f"of M(q) (kv={self.config.control.kv:g}, dt={self.dt:g} s)")
             hal.fault(reason)
             sup.fault(t_start, reason)
-            tau = np.zeros(self.model.nv)
+            tau = self._no_torque
             torque_on = False
         # The one clip: the HAL's, which returns what the actuators will apply (after their
         # quantization); gravity rides on top of the command and is taken off again.
-        applied = np.zeros(self.model.nv)
+        applied = self._no_torque
         written = False
         try:
             if torque_on and hal.state is LifecycleState.INACTIVE:
@@ -233,6 +238,7 @@ class SlaveNode(NodeBase):
             self.hal_errors += 1
             hal.fault(f"write failed: {exc}")
             sup.fault(t_start, f"HAL write failed: {exc}")
+        t_write = self.clock()
         # What went through the slave port: the applied torque less MBFC's velocity loop (the
         # model advances with it: anti-windup), or all of it without MBFC; nothing when the
         # coupling is off. Eq. 5 is accounted with that, in joint space (tau_d^T q' = F_d^T x').
@@ -251,19 +257,16 @@ class SlaveNode(NodeBase):
         tau = applied
 
         # publish
-        now = t_write = self.clock()
-        echo_seq, echo_t, echo_hold = self.peer.echo(now)
+        now = self.clock()
         flags = Flags.TORQUE_ON if hal.state is LifecycleState.ACTIVE else Flags.NONE
         if sup.state is SupervisorState.FAULT:
             flags |= Flags.FAULT
-        out = SlaveState(
-            stream_id=self.stream_id, seq=self.seq, t_ns=now, x=tuple((x_s + self.offset).tolist()),
-            xdot=tuple(xd_s.tolist()), force=tuple(F_e.tolist()), mode=_MODE[sup.state],
-            flags=flags, echo_seq=echo_seq, echo_t_ns=echo_t, echo_hold_ns=echo_hold,
-            energy_out_J=coupling.port.out, energy_passed_J=coupling.passed_J,
-        )
         try:
-            self.link.publish_state(encode(out))
+            data = self.encoder.encode(
+                self.seq, now, _MODE[sup.state], flags, self.peer.echo(now),
+                tuple((x_s + self.offset).tolist()), tuple(xd_s.tolist()), tuple(F_e.tolist()),
+                float(coupling.port.out), float(coupling.passed_J))
+            self.link.publish_state(data)
         except MessageError as exc:  # our own state out of the wire limits: never send it
             logger.error("not publishing an invalid slave state: %s", exc)
         t_publish = self.clock()
@@ -292,8 +295,9 @@ class SlaveNode(NodeBase):
                 coupling_J=coupling.observed_J, coupling_pc_active=coupling.active,
                 coupling_port_J=coupling.port.net, coupling_passed_J=coupling.passed_J,
                 peer_passed_J=np.nan if master is None else master.energy_passed_J,
-                passivity_active=sup.passivity_active,
+                passivity_active=sup.passivity_active, prev_step_ns=self._prev_step_ns,
             )
+            self._prev_step_ns = self.clock() - t_start
 
     # -- status --------------------------------------------------------------------------------
     def status(self) -> dict:

@@ -57,7 +57,7 @@ def test_every_key_figure_has_its_command():
 
 # Pages another change adds (the CAN backend's page, the loops' timing, recordings): drop a name
 # from here once its page is in the repository.
-PENDING = {"docs/performance.md"}
+PENDING: set[str] = set()
 
 
 def test_the_links_of_the_readme_and_the_docs_resolve():
