@@ -166,11 +166,16 @@ class PassivityConfig:
     on both sides."""
 
     enabled: bool = True  # observers always run; this switches the controllers
-    threshold_J: float = 0.002  # energy a side may let out beyond its tank (J)
+    threshold_J: float = 0.0001  # energy a side may let out beyond its tank (J)
     max_damping: float = 200.0  # most damping a controller adds on its port (N s/m)
     pass_fraction: float = 0.8  # share of the energy that came in passed on to the peer
     reserve_J: float = 0.0  # energy that came in kept to be let out at the same port (J)
-    tank_max_J: float = 1.0  # most energy a side holds; more is dropped (J)
+    tank_max_J: float = 0.0005  # most energy a side holds; more is dropped (J)
+    # the force-channel fade (four-channel only): the gain on this side's force channel
+    fade_energy_J: float = 0.001  # let out past the threshold: takes the gain 1 -> 0 (J); 0: off
+    fade_floor_W: float = 0.04  # power let out past the threshold that does not fade it (W)
+    fade_recovery_s: float = 1.0  # time for the gain to climb back from 0 to 1 (s)
+    fade_master: bool = False  # fade the master's force channel too (the slave's always)
 
     def validate(self, key: str = "passivity") -> None:
         check(math.isfinite(self.threshold_J) and self.threshold_J >= 0,
@@ -182,6 +187,12 @@ class PassivityConfig:
         check(math.isfinite(self.tank_max_J) and self.tank_max_J >= self.reserve_J,
               f"{key}.tank_max_J", "must be finite and >= reserve_J")
         check(0.0 <= self.pass_fraction <= 1.0, f"{key}.pass_fraction", "must be in [0, 1]")
+        check(math.isfinite(self.fade_energy_J) and self.fade_energy_J >= 0,
+              f"{key}.fade_energy_J", "must be finite and >= 0 (0: no fade)")
+        check(math.isfinite(self.fade_floor_W) and self.fade_floor_W >= 0,
+              f"{key}.fade_floor_W", "must be finite and >= 0")
+        check(math.isfinite(self.fade_recovery_s) and self.fade_recovery_s > 0,
+              f"{key}.fade_recovery_s", "must be finite and > 0")
 
 
 @dataclass(frozen=True)

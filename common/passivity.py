@@ -100,6 +100,13 @@ class CouplingPassivity:
         self._prev_force: np.ndarray | None = None
         self._prev_position: np.ndarray | None = None
         self._step: np.ndarray | None = None
+        # the force-channel fade: this side's gain on its law's force channel
+        self.fades = (config.enabled and config.fade_energy_J > 0.0
+                      and (side == "slave" or config.fade_master))
+        self.gain = 1.0
+        self.min_gain = 1.0
+        self.faded_J = 0.0  # energy let out past the threshold and the floor: what faded it
+        self.fade_cycles = 0
 
     def engage(self, peer_passed_J: float) -> None:
         """Open a new energy account: an empty tank, and the peer's passed sum as its engaging
@@ -108,6 +115,7 @@ class CouplingPassivity:
         self.tank_J = 0.0
         self._peer_passed = float(peer_passed_J)
         self.active = False
+        self.gain = 1.0
 
     def disengage(self) -> None:
         self.engaged = False
@@ -125,6 +133,17 @@ class CouplingPassivity:
         if excess > 0.0:
             self.tank_J -= excess
             self.dropped_J += excess
+
+    @property
+    def channel_gain(self) -> float:
+        """``g``: the gain on this side's force channel (1 unless this side fades and is
+        engaged)."""
+        return self.gain if (self.fades and self.engaged) else 1.0
+
+    def law_force(self, position: np.ndarray, force: np.ndarray) -> np.ndarray:
+        """This side's half of the law with its force channel faded: ``F_pd + g F_fc`` (the two
+        channels of ``common.teleop``'s ``split``; with ``g = 1`` exactly their sum)."""
+        return position + self.channel_gain * force
 
     @property
     def observed_J(self) -> float:
@@ -207,6 +226,23 @@ class CouplingPassivity:
         else:
             self.tank_J += energy
         self.min_observed_J = min(self.min_observed_J, self.tank_J)
+        if self.fades:
+            self._fade(energy)
+
+    def _fade(self, energy: float) -> None:
+        """One cycle of the force-channel gain: it climbs back at ``1 / fade_recovery_s`` per
+        second, and falls by ``beyond / fade_energy_J`` where ``beyond`` is what this cycle let
+        out past the threshold, less the floor ``fade_floor_W dt``."""
+        c = self.config
+        gain = min(1.0, self.gain + self.dt / c.fade_recovery_s)
+        if energy < 0.0:
+            beyond = min(-energy, -c.threshold_J - self.tank_J) - c.fade_floor_W * self.dt
+            if beyond > 0.0:
+                gain = max(0.0, gain - beyond / c.fade_energy_J)
+                self.faded_J += beyond
+                self.fade_cycles += 1
+        self.gain = gain
+        self.min_gain = min(self.min_gain, gain)
 
     def status(self) -> dict:
         """The passivity part of the status message."""
@@ -224,4 +260,6 @@ class CouplingPassivity:
             "events": self.events,
             "max_damping": self.max_damping_used,
             "activations_t_ns": list(self.activations),
+            "fade": {"on": self.fades, "gain": self.channel_gain, "min_gain": self.min_gain,
+                     "faded_J": self.faded_J, "cycles": self.fade_cycles},
         }

@@ -32,7 +32,9 @@ force channels form a loop through both halves and the network, which is what co
 stability against stiff environments (section 5.2.1).
 
 Each side's PD channel uses its own current measurement and the newest peer signals received, so
-``F_cs`` and ``-F_cm`` differ while signals are in flight.
+``F_cs`` and ``-F_cm`` differ while signals are in flight. ``split`` gives each half's force in
+its two channels (PD and force), so the coupling's passivity control (``common.passivity``) can
+fade the force channel alone.
 """
 
 from __future__ import annotations
@@ -111,12 +113,20 @@ class MasterHalf(_Half):
 
     def step(self, x_m: np.ndarray, xd_m: np.ndarray, slave: PeerSignals | None) -> np.ndarray:
         """Control force on the master device, ``F_cm`` (N). Zero until engaged and heard from."""
+        position, force = self.split(x_m, xd_m, slave)
+        return position + force
+
+    def split(self, x_m: np.ndarray, xd_m: np.ndarray, slave: PeerSignals | None
+              ) -> tuple[np.ndarray, np.ndarray]:
+        """``F_cm`` in its two channels: the PD channel ``-F_pd`` and the force channel
+        ``-C_2 F_e`` (zero for position-position); their sum is :meth:`step`'s."""
         if slave is None or not self.engaged:
-            return np.zeros_like(x_m, dtype=float)
-        F_cm = -self._pd(x_m, xd_m, slave.x, slave.xdot)
-        if self.four_channel:
-            F_cm = F_cm - self.gains.force_feedback * slave.force
-        return F_cm
+            zero = np.zeros_like(x_m, dtype=float)
+            return zero, zero
+        position = -self._pd(x_m, xd_m, slave.x, slave.xdot)
+        if not self.four_channel:
+            return position, np.zeros_like(position)
+        return position, -(self.gains.force_feedback * np.asarray(slave.force, dtype=float))
 
 
 class SlaveHalf(_Half):
@@ -124,13 +134,21 @@ class SlaveHalf(_Half):
 
     def step(self, x_s: np.ndarray, xd_s: np.ndarray, master: PeerSignals | None) -> np.ndarray:
         """Control force on the slave, ``F_cs`` (N). Zero until engaged and heard from."""
+        position, force = self.split(x_s, xd_s, master)
+        return position + force
+
+    def split(self, x_s: np.ndarray, xd_s: np.ndarray, master: PeerSignals | None
+              ) -> tuple[np.ndarray, np.ndarray]:
+        """``F_cs`` in its two channels: the PD channel ``F_pd`` and the force channel
+        ``C_3 F_h_hat`` (zero for position-position); their sum is :meth:`step`'s."""
         if master is None or not self.engaged:
-            return np.zeros_like(x_s, dtype=float)
-        F_cs = self._pd(master.x, master.xdot, x_s, xd_s)
-        if self.four_channel:
-            F_h_hat = -master.force
-            F_cs = F_cs + self.gains.force_feedforward * F_h_hat
-        return F_cs
+            zero = np.zeros_like(x_s, dtype=float)
+            return zero, zero
+        position = self._pd(master.x, master.xdot, x_s, xd_s)
+        if not self.four_channel:
+            return position, np.zeros_like(position)
+        F_h_hat = -np.asarray(master.force, dtype=float)
+        return position, self.gains.force_feedforward * F_h_hat
 
 
 #: Laws by name: whether each uses the 4-channel force channels.

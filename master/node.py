@@ -160,7 +160,8 @@ class MasterNode(NodeBase):
             ramp = 1.0 if ramp_s <= 0 else min(1.0, (t_start - self.engaged_at_ns) / (ramp_s * 1e9))
             signals = PeerSignals(np.array(slave.x), np.array(slave.xdot),
                                   np.array(slave.force))
-            F_cm = coupling.control(t_start, ramp * self.half.step(x_m, xd_m, signals), xd_m)
+            F_law = coupling.law_force(*self.half.split(x_m, xd_m, signals))
+            F_cm = coupling.control(t_start, ramp * F_law, xd_m)
         try:
             if hal.state is LifecycleState.ACTIVE:
                 F_cm = hal.write(t_start, F_cm)  # what the device applies (clipped)

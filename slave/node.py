@@ -208,7 +208,8 @@ class SlaveNode(NodeBase):
             ramp = sup.ramp(t_start)
             signals = PeerSignals(np.array(master.x), np.array(master.xdot),
                                   np.array(master.force))
-            F_cs = coupling.control(t_start, ramp * self.half.step(x_s, xd_s, signals), xd_s)
+            F_law = coupling.law_force(*self.half.split(x_s, xd_s, signals))
+            F_cs = coupling.control(t_start, ramp * F_law, xd_s)
             F_d = sup.passivity_damping(F_cs, xd_s, F_e, xd_s)
             tau_d = J_task.T @ F_d
             t_law = self.clock()

@@ -185,8 +185,9 @@ def test_a_round_trip_loses_all_but_pass_fraction_squared():
     master again: with pass_fraction g each side passes g of what came in, so the master may
     let out at most g^2 of what it put in (closed form), and the controller holds it there."""
     g = 0.8
-    m = CouplingPassivity(PassivityConfig(pass_fraction=g, threshold_J=0.0), DT, "master")
-    s = CouplingPassivity(PassivityConfig(pass_fraction=g, threshold_J=0.0), DT, "slave")
+    cfg = PassivityConfig(pass_fraction=g, threshold_J=0.0, tank_max_J=1.0)  # no cap at 0.1 J
+    m = CouplingPassivity(cfg, DT, "master")
+    s = CouplingPassivity(cfg, DT, "slave")
     m.engage(0.0)
     s.engage(0.0)
     v = np.array([0.1])
@@ -217,3 +218,99 @@ def test_a_round_trip_loses_all_but_pass_fraction_squared():
 def test_bad_passivity_config_is_refused_with_the_key_named(values, key):
     with pytest.raises(ConfigError, match=key):
         PassivityConfig(**values).validate()
+
+
+def test_the_force_channel_fades_by_what_went_past_the_threshold_and_recovers():
+    """Closed form of the fade: a port that lets out ``P`` W from an empty tank crosses
+    ``-threshold`` after ``threshold / (P dt)`` cycles; from then on each cycle's gain falls by
+    ``(P dt - floor dt) / fade_energy_J`` and climbs by ``dt / fade_recovery_s`` (never above 1);
+    once nothing
+    goes out, it climbs back linearly to 1. The tank's books are those without the fade."""
+    threshold, fade, floor, recovery = 1e-4, 1e-3, 0.04, 1.0
+    pc = side(threshold_J=threshold, fade_energy_J=fade, fade_floor_W=floor,
+              fade_recovery_s=recovery)
+    twin = side(threshold_J=threshold, fade_energy_J=0.0)  # the same books, no fade
+    assert pc.fades and not twin.fades
+    pc.engage(0.0)
+    twin.engage(0.0)
+    power = 0.1  # W let out: 100 uJ a cycle
+    for _ in range(1):  # the first cycle reaches exactly -threshold: nothing past it
+        pc.account_power(-power)
+        twin.account_power(-power)
+    assert pc.observed_J == pytest.approx(-threshold)
+    assert pc.channel_gain == 1.0 and pc.fade_cycles == 0
+    down, up = (power - floor) * DT / fade, DT / recovery  # per cycle (at 1, it climbs no more)
+    for k in range(1, 11):
+        pc.account_power(-power)
+        twin.account_power(-power)
+        assert pc.channel_gain == pytest.approx(1.0 - k * down + (k - 1) * up, rel=1e-9)
+    assert pc.faded_J == pytest.approx(10 * (power - floor) * DT, rel=1e-9)
+    assert pc.fade_cycles == 10
+    assert pc.tank_J == twin.tank_J and pc.port.out == twin.port.out  # books untouched
+    low = pc.channel_gain
+    for k in range(1, 101):  # quiet: climbs back at 1 / recovery per second
+        pc.account_power(0.0)
+        assert pc.channel_gain == pytest.approx(min(1.0, low + k * DT / recovery), rel=1e-9)
+    assert pc.min_gain == pytest.approx(low)
+    status = pc.status()["fade"]
+    assert status["on"] and status["cycles"] == 10 and status["min_gain"] == pytest.approx(low)
+    # a small outflow, under the floor, does not fade it
+    g = pc.channel_gain
+    pc.account_power(-0.5 * floor)
+    assert pc.channel_gain == pytest.approx(min(1.0, g + DT / recovery))
+
+
+def test_the_fade_scales_the_force_channel_only_and_is_off_where_configured():
+    position, force = np.array([1.0, -2.0]), np.array([0.5, 0.25])
+    pc = side(threshold_J=0.0, fade_energy_J=1e-3, fade_floor_W=0.0)
+    pc.engage(0.0)
+    assert np.array_equal(pc.law_force(position, force), position + force)
+    pc.account_power(-0.5)  # 0.5 mJ past the threshold: g = 0.5
+    g = pc.channel_gain
+    assert g == pytest.approx(0.5)
+    assert np.array_equal(pc.law_force(position, force), position + g * force)
+    pc.disengage()
+    assert pc.channel_gain == 1.0
+    pc.engage(0.0)  # a new engagement starts at full gain
+    assert pc.channel_gain == 1.0
+    # the master fades only with fade_master; neither side with the controllers off
+    cfg = PassivityConfig()
+    assert not CouplingPassivity(cfg, DT, "master").fades
+    assert CouplingPassivity(cfg, DT, "slave").fades
+    assert CouplingPassivity(PassivityConfig(fade_master=True), DT, "master").fades
+    assert not CouplingPassivity(PassivityConfig(enabled=False), DT, "slave").fades
+    assert not CouplingPassivity(PassivityConfig(fade_energy_J=0.0), DT, "slave").fades
+
+
+@pytest.mark.parametrize("delay, loss", [(20, 0.01), (200, 0.1)])
+def test_the_two_port_identity_holds_to_rounding_with_the_fade(delay, loss):
+    """Both sides fade their force channel (random, active laws) over a channel with delay,
+    random extra delay (reordering) and loss: at every cycle the 2-port's net energy is the sum
+    of the tanks, the energy in flight, withheld and dropped, to machine precision."""
+    rng = np.random.default_rng(delay)
+    cfg = PassivityConfig(fade_master=True, max_damping=50.0)
+    m = CouplingPassivity(cfg, DT, "master")
+    s = CouplingPassivity(cfg, DT, "slave")
+    m.engage(0.0)
+    s.engage(0.0)
+    boxes = {id(m): [], id(s): []}  # (arrival cycle, passed sum) for that side
+    faded = False
+    for k in range(3000):
+        for me in (m, s):
+            inbox = boxes[id(me)]
+            for item in [i for i in inbox if i[0] <= k]:
+                me.observe(item[1])
+                inbox.remove(item)
+        for me, peer in ((m, s), (s, m)):
+            v = rng.normal(0.0, 0.05, 2)
+            F = me.law_force(rng.normal(0.0, 1.0, 2) + 2.0 * v, rng.normal(0.0, 2.0, 2))
+            me.account(me.control(k, F, v), v)
+            if rng.random() >= loss:
+                boxes[id(peer)].append((k + delay + int(rng.integers(0, 30)), me.passed_J))
+        faded |= min(m.channel_gain, s.channel_gain) < 1.0
+        net = m.port.into + s.port.into - m.port.out - s.port.out
+        in_flight = (m.passed_J - s._peer_passed) + (s.passed_J - m._peer_passed)
+        books = (m.tank_J + s.tank_J + in_flight + m.withheld_J + s.withheld_J
+                 + m.dropped_J + s.dropped_J)
+        assert net == pytest.approx(books, abs=1e-12), k
+    assert faded
