@@ -48,8 +48,26 @@ threshold and the status says so (``min_observed_J``). The controller only ever 
 energy; the PD spring of the coupling pulls back the position drift it causes (Artigas et al.
 2011 control the drift itself; here it is reported, not corrected).
 
+**Force-channel fade** (four-channel only). The damper acts on velocity, so it cannot take
+out what the four-channel force channels put into a stiff contact where the slave hardly
+moves: ``F_e`` fed back to the master and ``-F_cm`` fed forward to the slave close a loop of
+gain ``C_2 C_3 = 1`` around the round trip, and an impact's force pulse comes back every
+``2 T`` (``docs/passivity.md``). So each fading side scales its half's force channel (the
+``split`` of ``common.teleop``) by a gain ``g`` in [0, 1]::
+
+    F      = F_pd + g F_fc
+    g_k    = min(1, g_(k-1) + dt / tau) - max(0, b_k - P_floor dt) / E_fade
+    b_k    = what cycle k let out past -E_thr:  min(-dE_k, -E_thr - L_k)  when dE_k < 0
+
+(clipped to [0, 1]; ``tau`` = ``fade_recovery_s``, ``E_fade`` = ``fade_energy_J``,
+``P_floor`` = ``fade_floor_W``, which keeps a contact's sensor-noise trickle from fading it).
+The slave fades by default, the master only with ``fade_master``. The fade only changes
+what the law asks for; the damping above still acts on the result, and the books are kept on
+the applied force as before, so the identity and the condition of the proof are unchanged.
+For position-position ``F_fc = 0`` and the fade does nothing.
+
 The dissipated energy, the cycles the controller acted, its largest damping and the times it
-became active are kept for the status key (:meth:`CouplingPassivity.status`). The design, its
+became active, and the fade's gain (now and lowest) are kept for the status key (:meth:`CouplingPassivity.status`). The design, its
 proof and the delay matrix's results are in ``docs/passivity.md``.
 """
 

@@ -4,6 +4,7 @@ two sides over a delayed, lossy channel keep the 2-port passive whatever the law
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections import deque
 
@@ -314,3 +315,30 @@ def test_the_two_port_identity_holds_to_rounding_with_the_fade(delay, loss):
                  + m.dropped_J + s.dropped_J)
         assert net == pytest.approx(books, abs=1e-12), k
     assert faded
+
+
+@pytest.mark.slow
+def test_four_channel_mbfc_settles_on_aluminum_at_50_ms_with_the_fade_and_bounces_without():
+    """The delay matrix's hardest case at one point: four-channel + MBFC on aluminum at 50 ms
+    one-way with 1 % loss, the shipped controllers on. It stays on the wall, its peak is within
+    twice position-position's, and the coupling's energy stays above the stated bound; the fade
+    acted (the slave's gain went below 1). Without the fade (``fade_energy_J = 0``) the force
+    channel's echo keeps it bouncing."""
+    from sim.config import load_config
+    from sim.delay_matrix import config_at
+    from sim.experiments import RunSpec, run_one
+
+    point = config_at(load_config(), 50.0, 0.0, 0.01)
+    runs = {}
+    for name, passivity in (("fade", point.passivity),
+                            ("no fade", dataclasses.replace(point.passivity, fade_energy_J=0.0))):
+        runs[name] = run_one(dataclasses.replace(point, passivity=passivity),
+                             RunSpec("four-channel", True, "aluminum")).metrics
+    pp = run_one(point, RunSpec("position-position", True, "aluminum")).metrics
+    m = runs["fade"]
+    assert m["contact_stable"], m
+    assert m["peak_contact_force_N"] <= 2.0 * pp["peak_contact_force_N"]
+    assert m["min_coupling_energy_J"] >= -0.06
+    assert m["force_tracking_ratio"] == pytest.approx(1.0, abs=0.02)
+    assert m["disengaged_cycles"] == 0
+    assert not runs["no fade"]["contact_stable"]
