@@ -67,8 +67,9 @@ the applied force as before, so the identity and the condition of the proof are 
 For position-position ``F_fc = 0`` and the fade does nothing.
 
 The dissipated energy, the cycles the controller acted, its largest damping and the times it
-became active, and the fade's gain (now and lowest) are kept for the status key (:meth:`CouplingPassivity.status`). The design, its
-proof and the delay matrix's results are in ``docs/passivity.md``.
+became active, and the fade's gain (now and lowest) are kept for the status key
+(:meth:`CouplingPassivity.status`). The design, its proof and the delay matrix's results are in
+``docs/passivity.md``.
 """
 
 from __future__ import annotations
