@@ -170,7 +170,7 @@ class PassivityConfig:
     max_damping: float = 200.0  # most damping a controller adds on its port (N s/m)
     pass_fraction: float = 0.8  # share of the energy that came in passed on to the peer
     reserve_J: float = 0.0  # energy that came in kept to be let out at the same port (J)
-    tank_max_J: float = 0.0005  # most energy a side holds; more is dropped (J)
+    tank_max_J: float = 0.0002  # most energy a side holds; more is dropped (J)
     # the force-channel fade (four-channel only): the gain on this side's force channel
     fade_energy_J: float = 0.001  # let out past the threshold: takes the gain 1 -> 0 (J); 0: off
     fade_floor_W: float = 0.04  # power let out past the threshold that does not fade it (W)

@@ -190,12 +190,16 @@ def test_slave_port_stays_passive_with_mbfc(matrix):
             assert run["min_slave_port_energy_J"] >= -1e-3, key
 
 
-def test_stated_disagreement_aluminum_calibration(matrix):
+def test_stated_disagreement_aluminum_calibration():
     """README, 'Where the simulation disagrees': on aluminum without MBFC the arm sticks at
-    impact, so the contact force is set by the impact, not by friction's 50 % deficit."""
-    runs, _, _ = matrix
-    ratio = runs[("position-position", False, "aluminum")]["force_tracking_ratio"]
-    assert 0.6 < ratio < 0.95
+    impact, so the contact force is set by the impact, not by friction's 50 % deficit. The
+    README's 0.80 is the paper's loop, the coupling's passivity controllers off (with them
+    on, the slave's small tank damps the approach and the stuck arm holds about 1.07)."""
+    config = load_config()
+    off = dataclasses.replace(config, passivity=dataclasses.replace(config.passivity,
+                                                                    enabled=False))
+    run = experiments.run_one(off, experiments.RunSpec("position-position", False, "aluminum"))
+    assert 0.6 < run.metrics["force_tracking_ratio"] < 0.95
 
 
 def test_config_is_not_mutated_by_a_run():
