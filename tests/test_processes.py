@@ -154,15 +154,17 @@ def test_killed_master_gives_hold_then_torque_off_and_restart_reengages_without_
     state, seq = d["state"], d["peer_seq"]
     first_engaged = np.flatnonzero(state == ENGAGED)[0]
     off = first_engaged + np.flatnonzero(state[first_engaged:] == IDLE)[0]  # torque off
-    # the HOLD the kill caused: the last ENGAGED -> HOLD step before the torque-off (a loaded
-    # machine may also have put the slave in HOLD earlier, for a late cycle)
-    steps = np.flatnonzero((state[:off - 1] == ENGAGED) & (state[1:off] == HOLD)) + 1
-    hold = steps[-1]
-    # the last cycle in which a new master message had arrived before the kill
-    changes = np.flatnonzero(np.diff(seq[:hold]) != 0) + 1
+    # the last cycle in which a new master message had arrived before the torque-off: the kill
+    # (a loaded machine may have stalled the master before it and put the slave in HOLD early,
+    # so this is found from the torque-off, not from the HOLD)
+    changes = np.flatnonzero(np.diff(seq[:off]) != 0) + 1
     last_msg = changes[-1]
-    assert t[hold] - t[last_msg] <= 0.050, t[hold] - t[last_msg]  # s
-    assert 0.15 <= t[off] - t[last_msg] <= 0.35  # torque off after the 200 ms watchdog
+    # within 50 ms of the last message the slave is out of ENGAGED, and stays out until the
+    # torque goes off
+    after = np.arange(last_msg, off)[t[last_msg:off] - t[last_msg] > 0.050]
+    assert after.size and not np.any(state[after] == ENGAGED), state[last_msg:off]
+    assert np.all(state[after] == HOLD)
+    assert 0.15 <= t[off] - t[last_msg] <= 0.35, t[off] - t[last_msg]  # the 200 ms watchdog
     assert not d["torque_on"][off + 5]
     # re-engagement with the restarted master: no jump in position or torque
     again = off + np.flatnonzero(state[off:] == ENGAGED)[0]
