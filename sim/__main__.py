@@ -393,7 +393,7 @@ def main(argv: list[str] | None = None) -> int:
                      "schedule such as released,held@0.3,released@5 (s from when its drive is "
                      "first enabled; default: released, pressed 0.3 s after)")
     dev.add_argument("--record", metavar="FILE", help="save the plant's ground truth at each "
-                     "sample (.npz) at exit (the first 600 s, or --duration)")
+                     "sample (.npz, written at exit; it grows with the run)")
     dev.set_defaults(func=_can_devices)
     from sim import plot as plot_command
 
