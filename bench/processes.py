@@ -44,6 +44,7 @@ from pathlib import Path
 import numpy as np
 
 from common.messages import Flags, MasterState, Mode, SlaveState, decode, encode, new_stream_id
+from common.recording import load as load_recording
 from sim.demo import free_port, run_demo, stop_processes
 from sim.experiments import json_safe
 
@@ -141,7 +142,7 @@ def run_floor(seconds: float, realtime: bool) -> dict:
 def run_project(seconds: float, realtime: bool, out: Path) -> dict:
     summary = run_demo(seconds, out, extra_slave=rt_args(realtime, 1),
                        extra_master=rt_args(realtime, 0))
-    s = dict(np.load(out / "slave.npz"))
+    s = load_recording(out / "slave.mcap")  # the demo records MCAP (docs/recording.md)
     t_engaged = s["t_ns"][np.flatnonzero(s["state"] == 1)[0]]
     after = s["t_ns"] >= t_engaged
     d = deadlines(s["t_ns"][after], s["lateness_ns"][after], seconds)
@@ -170,7 +171,7 @@ def run_project(seconds: float, realtime: bool, out: Path) -> dict:
 # -- codec ---------------------------------------------------------------------------------------
 def real_messages(out: Path) -> tuple[MasterState, SlaveState]:
     """A master and a slave message as the last run sent them, from its recordings."""
-    s, m = np.load(out / "slave.npz"), np.load(out / "master.npz")
+    s, m = load_recording(out / "slave.mcap"), load_recording(out / "master.mcap")
     i, j = int(np.flatnonzero(s["state"] == 1)[-1]), int(np.flatnonzero(m["mode"] == 1)[-1])
     master = MasterState(
         stream_id=new_stream_id(), seq=j, t_ns=int(m["t_ns"][j]),
