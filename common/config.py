@@ -328,6 +328,7 @@ class PassivityConfig:
     fade_floor_W: float = 0.04  # power let out past the threshold that does not fade it (W)
     fade_recovery_s: float = 1.0  # time for the gain to climb back from 0 to 1 (s)
     fade_master: bool = False  # fade the master's force channel too (the slave's always)
+    force_filter_s: float = 0.01  # low-pass time constant on that force channel (s); 0: off
 
     def validate(self, key: str = "passivity") -> None:
         check(math.isfinite(self.threshold_J) and self.threshold_J >= 0,
@@ -345,6 +346,8 @@ class PassivityConfig:
               f"{key}.fade_floor_W", "must be finite and >= 0")
         check(math.isfinite(self.fade_recovery_s) and self.fade_recovery_s > 0,
               f"{key}.fade_recovery_s", "must be finite and > 0")
+        check(math.isfinite(self.force_filter_s) and self.force_filter_s >= 0,
+              f"{key}.force_filter_s", "must be finite and >= 0 (0: no filter)")
 
 
 @dataclass(frozen=True)

@@ -61,10 +61,22 @@ gain ``C_2 C_3 = 1`` around the round trip, and an impact's force pulse comes ba
 
 (clipped to [0, 1]; ``tau`` = ``fade_recovery_s``, ``E_fade`` = ``fade_energy_J``,
 ``P_floor`` = ``fade_floor_W``, which keeps a contact's sensor-noise trickle from fading it).
-The slave fades by default, the master only with ``fade_master``. The fade only changes
-what the law asks for; the damping above still acts on the result, and the books are kept on
-the applied force as before, so the identity and the condition of the proof are unchanged.
-For position-position ``F_fc = 0`` and the fade does nothing.
+
+The fade acts only once the port has let energy out, so an impact's *first* echo, which at a
+long delay arrives before that, comes back at full gain. So the same sides also low-pass their
+force channel, ``F_fc`` above being replaced by ``y`` (``tau_f`` = ``force_filter_s``)::
+
+    y_k = y_(k-1) + dt / (tau_f + dt) (F_fc,k - y_(k-1)),   y = F_fc at the first cycle
+
+The loop ``C_2 C_3 = 1`` passes an impact's pulse (a few ms wide) unchanged every round trip;
+a first-order low-pass has ``|H| < 1`` at every frequency above zero and lowers a pulse of
+width ``w`` to ``1 - exp(-w / tau_f)`` of its height, so each echo comes back lower and wider,
+while a steady contact force (``H(0) = 1``) is passed as it is.
+
+The slave fades and filters by default, the master only with ``fade_master``. The fade and
+the filter only change what the law asks for; the damping above still acts on the result,
+and the books are kept on the applied force as before, so the identity and the condition of
+the proof are unchanged. For position-position ``F_fc = 0`` and both do nothing.
 
 The dissipated energy, the cycles the controller acted, its largest damping and the times it
 became active, and the fade's gain (now and lowest) are kept for the status key
@@ -126,6 +138,10 @@ class CouplingPassivity:
         self.min_gain = 1.0
         self.faded_J = 0.0  # energy let out past the threshold and the floor: what faded it
         self.fade_cycles = 0
+        # the force channel's low-pass, on the same sides as the fade
+        self.filters = (config.enabled and config.force_filter_s > 0.0
+                        and (side == "slave" or config.fade_master))
+        self._fc: np.ndarray | None = None  # the force channel, low-passed
 
     def engage(self, peer_passed_J: float) -> None:
         """Open a new energy account: an empty tank, and the peer's passed sum as its engaging
@@ -135,6 +151,7 @@ class CouplingPassivity:
         self._peer_passed = float(peer_passed_J)
         self.active = False
         self.gain = 1.0
+        self._fc = None
 
     def disengage(self) -> None:
         self.engaged = False
@@ -160,8 +177,16 @@ class CouplingPassivity:
         return self.gain if (self.fades and self.engaged) else 1.0
 
     def law_force(self, position: np.ndarray, force: np.ndarray) -> np.ndarray:
-        """This side's half of the law with its force channel faded: ``F_pd + g F_fc`` (the two
-        channels of ``common.teleop``'s ``split``; with ``g = 1`` exactly their sum)."""
+        """This side's half of the law with its force channel filtered and faded:
+        ``F_pd + g y(F_fc)`` (the two channels of ``common.teleop``'s ``split``; with ``g = 1``
+        and no filter exactly their sum). Call it once per cycle: it advances the filter."""
+        if self.filters and self.engaged:
+            tau = self.config.force_filter_s
+            if self._fc is None:
+                self._fc = np.array(force, dtype=float)
+            else:
+                self._fc += (self.dt / (tau + self.dt)) * (force - self._fc)
+            force = self._fc
         return position + self.channel_gain * force
 
     @property
@@ -280,5 +305,6 @@ class CouplingPassivity:
             "max_damping": self.max_damping_used,
             "activations_t_ns": list(self.activations),
             "fade": {"on": self.fades, "gain": self.channel_gain, "min_gain": self.min_gain,
-                     "faded_J": self.faded_J, "cycles": self.fade_cycles},
+                     "faded_J": self.faded_J, "cycles": self.fade_cycles,
+                     "filter_s": self.config.force_filter_s if self.filters else 0.0},
         }

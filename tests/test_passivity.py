@@ -215,7 +215,9 @@ def test_a_round_trip_loses_all_but_pass_fraction_squared():
                                          ({"max_damping": math.nan}, "max_damping"),
                                          ({"reserve_J": -0.1}, "reserve_J"),
                                          ({"reserve_J": 0.01, "tank_max_J": 0.001}, "tank_max_J"),
-                                         ({"pass_fraction": 1.5}, "pass_fraction")])
+                                         ({"pass_fraction": 1.5}, "pass_fraction"),
+                                         ({"force_filter_s": -0.01}, "force_filter_s"),
+                                         ({"force_filter_s": math.inf}, "force_filter_s")])
 def test_bad_passivity_config_is_refused_with_the_key_named(values, key):
     with pytest.raises(ConfigError, match=key):
         PassivityConfig(**values).validate()
@@ -283,15 +285,54 @@ def test_the_fade_scales_the_force_channel_only_and_is_off_where_configured():
     assert not CouplingPassivity(PassivityConfig(fade_energy_J=0.0), DT, "slave").fades
 
 
+def test_the_force_channel_is_low_passed_in_closed_form_and_the_position_channel_is_not():
+    """A step of the force channel after engagement comes through as a first-order response,
+    ``y_k = F0 + (F1 - F0)(1 - a^k)`` with ``a = tau / (tau + dt)``; the first value after
+    engaging passes as it is, the PD channel is never filtered, and a steady force channel
+    is passed unchanged (unit DC gain). Only the slave filters by default; no side with the
+    controllers off or ``force_filter_s = 0``."""
+    tau = 0.01
+    pc = side(force_filter_s=tau, fade_energy_J=0.0)
+    assert pc.filters
+    position = np.array([0.3, -0.2])
+    F0, F1 = np.array([1.0, 2.0]), np.array([5.0, -2.0])
+    pc.engage(0.0)
+    assert np.array_equal(pc.law_force(position, F0), position + F0)
+    a = tau / (tau + DT)
+    for k in range(1, 60):
+        expected = position + F0 + (F1 - F0) * (1.0 - a ** k)
+        assert np.allclose(pc.law_force(position, F1), expected, rtol=0, atol=1e-12), k
+    for _ in range(2000):
+        out = pc.law_force(position, F1)
+    assert np.allclose(out, position + F1, rtol=0, atol=1e-9)
+    # a new engagement starts the filter afresh from the force channel it is given
+    pc.disengage()
+    pc.engage(0.0)
+    assert np.array_equal(pc.law_force(position, F0), position + F0)
+    assert pc.status()["fade"]["filter_s"] == tau
+    cfg = PassivityConfig()
+    assert cfg.force_filter_s > 0.0
+    assert CouplingPassivity(cfg, DT, "slave").filters
+    assert not CouplingPassivity(cfg, DT, "master").filters
+    assert CouplingPassivity(PassivityConfig(fade_master=True), DT, "master").filters
+    assert not CouplingPassivity(PassivityConfig(enabled=False), DT, "slave").filters
+    off = CouplingPassivity(PassivityConfig(force_filter_s=0.0), DT, "slave")
+    assert not off.filters
+    off.engage(0.0)
+    off.law_force(position, F0)
+    assert np.array_equal(off.law_force(position, F1), position + F1)
+
+
 @pytest.mark.parametrize("delay, loss", [(20, 0.01), (200, 0.1)])
 def test_the_two_port_identity_holds_to_rounding_with_the_fade(delay, loss):
-    """Both sides fade their force channel (random, active laws) over a channel with delay,
-    random extra delay (reordering) and loss: at every cycle the 2-port's net energy is the sum
-    of the tanks, the energy in flight, withheld and dropped, to machine precision."""
+    """Both sides fade and low-pass their force channel (random, active laws) over a channel
+    with delay, random extra delay (reordering) and loss: at every cycle the 2-port's net energy
+    is the sum of the tanks, the energy in flight, withheld and dropped, to machine precision."""
     rng = np.random.default_rng(delay)
     cfg = PassivityConfig(fade_master=True, max_damping=50.0)
     m = CouplingPassivity(cfg, DT, "master")
     s = CouplingPassivity(cfg, DT, "slave")
+    assert m.filters and s.filters
     m.engage(0.0)
     s.engage(0.0)
     boxes = {id(m): [], id(s): []}  # (arrival cycle, passed sum) for that side
@@ -318,27 +359,29 @@ def test_the_two_port_identity_holds_to_rounding_with_the_fade(delay, loss):
 
 
 @pytest.mark.slow
-def test_four_channel_mbfc_settles_on_aluminum_at_50_ms_with_the_fade_and_bounces_without():
-    """The delay matrix's hardest case at one point: four-channel + MBFC on aluminum at 50 ms
-    one-way with 1 % loss, the shipped controllers on. It stays on the wall, its peak is within
-    twice position-position's, and the coupling's energy stays above the stated bound; the fade
-    acted (the slave's gain went below 1). Without the fade (``fade_energy_J = 0``) the force
-    channel's echo keeps it bouncing."""
+def test_four_channel_mbfc_settles_on_aluminum_at_200_ms_with_the_filter_and_bounces_without():
+    """The delay matrix's hardest case at its longest delay: four-channel + MBFC on aluminum at
+    200 ms one-way with 1 % loss, the shipped controllers on. It stays on the wall, its peak is
+    within twice position-position's, the coupling's energy stays above the stated bound and
+    the force tracking within 2 %. Without the force channel's low-pass
+    (``force_filter_s = 0``, the fade alone) the impact's first echo comes back at full gain
+    and keeps it bouncing; at 50 ms, with neither the filter nor the fade, it bounces too."""
     from sim.config import load_config
     from sim.delay_matrix import config_at
     from sim.experiments import RunSpec, run_one
 
-    point = config_at(load_config(), 50.0, 0.0, 0.01)
-    runs = {}
-    for name, passivity in (("fade", point.passivity),
-                            ("no fade", dataclasses.replace(point.passivity, fade_energy_J=0.0))):
-        runs[name] = run_one(dataclasses.replace(point, passivity=passivity),
-                             RunSpec("four-channel", True, "aluminum")).metrics
+    spec = RunSpec("four-channel", True, "aluminum")
+    point = config_at(load_config(), 200.0, 0.0, 0.01)
+    m = run_one(point, spec).metrics
     pp = run_one(point, RunSpec("position-position", True, "aluminum")).metrics
-    m = runs["fade"]
     assert m["contact_stable"], m
     assert m["peak_contact_force_N"] <= 2.0 * pp["peak_contact_force_N"]
     assert m["min_coupling_energy_J"] >= -0.06
     assert m["force_tracking_ratio"] == pytest.approx(1.0, abs=0.02)
     assert m["disengaged_cycles"] == 0
-    assert not runs["no fade"]["contact_stable"]
+    unfiltered = dataclasses.replace(point.passivity, force_filter_s=0.0)
+    assert not run_one(dataclasses.replace(point, passivity=unfiltered),
+                       spec).metrics["contact_stable"]
+    at50 = config_at(load_config(), 50.0, 0.0, 0.01)
+    bare = dataclasses.replace(at50.passivity, force_filter_s=0.0, fade_energy_J=0.0)
+    assert not run_one(dataclasses.replace(at50, passivity=bare), spec).metrics["contact_stable"]
