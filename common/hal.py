@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import importlib
 import logging
+import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from enum import Enum
@@ -48,12 +49,25 @@ __all__ = [
     "HalStateError",
     "HalReading",
     "Hal",
+    "all_finite",
     "SLAVE_BACKENDS",
     "MASTER_BACKENDS",
     "backend_class",
     "backend_names",
     "create",
 ]
+
+
+def all_finite(*vectors: np.ndarray) -> bool:
+    """True when every element of these 1-D arrays is finite.
+
+    The test runs on Python floats: on a few elements, one ``np.isfinite(a).all()`` costs
+    about five times as much (two numpy calls and a temporary array).
+    """
+    for vector in vectors:
+        if not all(map(math.isfinite, vector.tolist())):
+            return False
+    return True
 
 
 class LifecycleState(Enum):
@@ -218,12 +232,15 @@ class Hal(ABC):
             self.counters.refused_writes += 1
             raise HalStateError(f"write() refused in state {self.state.name}: torque needs ACTIVE")
         tau = np.asarray(tau, dtype=float)
-        if tau.shape != (self.n,) or not np.isfinite(tau).all():
+        if tau.shape != (self.n,) or not all_finite(tau):
             self.counters.rejected_commands += 1
             raise ValueError(f"torque command must be {self.n} finite values, got {tau!r}")
-        limit = self.torque_limit
-        applied = np.minimum(np.maximum(tau, -limit), limit)  # np.clip, without its wrapper
-        if (applied != tau).any():
+        # the clip on Python floats: on a few axes, cheaper than numpy's calls
+        asked = tau.tolist()
+        clipped = [min(max(value, -limit), limit)
+                   for value, limit in zip(asked, self.torque_limit.tolist(), strict=True)]
+        applied = np.array(clipped, dtype=float)
+        if clipped != asked:
             self.counters.clipped_commands += 1
         self.counters.writes += 1
         delivered = self._write(t_ns, applied)

@@ -43,7 +43,7 @@ import numpy as np
 from common import model as robot_model
 from common import recording
 from common.config import NodeConfig
-from common.hal import Hal, HalError, LifecycleState
+from common.hal import Hal, HalError, LifecycleState, all_finite
 from common.link import PeerLink
 from common.mbfc import ModelBasedForceController, check_gains
 from common.messages import (
@@ -149,8 +149,7 @@ class SlaveNode(NodeBase):
             return
         t_read = self.clock()
         q, v = r.q, r.v
-        if not (np.isfinite(q).all() and np.isfinite(v).all()
-                and np.isfinite(r.wrench_sensor).all()):
+        if not all_finite(q, v, r.wrench_sensor):
             # no valid sample yet (a device has not answered): never control on it
             if hal.state is LifecycleState.ACTIVE:
                 hal.fault("joint or force readings missing")
@@ -214,7 +213,7 @@ class SlaveNode(NodeBase):
             tau = -self.config.supervisor.hold_damping * v
 
         torque_on = state in (SupervisorState.ENGAGED, SupervisorState.HOLD)
-        if torque_on and not np.isfinite(tau).all():
+        if torque_on and not all_finite(tau):
             reason = (f"non-finite joint torque {tau.tolist()} (state {state.value}): the "
                       f"controller diverged; MBFC needs K_v*dt below the smallest eigenvalue "
                       f"of M(q) (kv={self.config.control.kv:g}, dt={self.dt:g} s)")
