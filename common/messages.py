@@ -49,6 +49,7 @@ __all__ = [
     "SCHEMA_VERSION",
     "NO_ECHO",
     "LIVE_FLAGS",
+    "is_live",
     "new_stream_id",
     "MAX_MESSAGE_BYTES",
     "MessageKind",
@@ -127,6 +128,13 @@ class Flags(IntFlag):
 
 LIVE_FLAGS = Flags.DEADMAN | Flags.ENGAGE_REQUEST
 """Both must be set in a master message for the slave to couple (or stay coupled)."""
+_LIVE_BITS = int(LIVE_FLAGS)
+
+
+def is_live(flags: int) -> bool:
+    """``flags`` carry both :data:`LIVE_FLAGS` (the test on plain ints: ``Flags``'s own
+    ``&`` is a Python-level call that builds a new member)."""
+    return int(flags) & _LIVE_BITS == _LIVE_BITS
 
 _KNOWN_FLAG_BITS = int(Flags.DEADMAN | Flags.ENGAGE_REQUEST | Flags.TORQUE_ON | Flags.FAULT)
 _FLAGS_BY_VALUE = tuple(Flags(value) for value in range(_KNOWN_FLAG_BITS + 1))
@@ -793,7 +801,7 @@ class Receiver:
         self._newest_t_receive_ns = t_ns
         self._refused_since_ns, self._refused_run = None, 0
         self.counters.accepted += 1
-        if msg.flags & LIVE_FLAGS != LIVE_FLAGS:
+        if not is_live(msg.flags):
             self.released += 1
         return True
 

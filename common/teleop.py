@@ -39,6 +39,7 @@ fade the force channel alone.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -83,6 +84,14 @@ class PeerSignals:
     force: np.ndarray
 
 
+@functools.lru_cache(maxsize=8)
+def _zero_channel(n: int) -> np.ndarray:
+    """The force channel of position-position, n zeros: built once, read-only."""
+    zero = np.zeros(n)
+    zero.flags.writeable = False
+    return zero
+
+
 @dataclass
 class _Half:
     gains: CouplingGains = field(default_factory=CouplingGains)
@@ -125,7 +134,7 @@ class MasterHalf(_Half):
             return zero, zero
         position = -self._pd(x_m, xd_m, slave.x, slave.xdot)
         if not self.four_channel:
-            return position, np.zeros_like(position)
+            return position, _zero_channel(position.size)
         return position, -(self.gains.force_feedback * np.asarray(slave.force, dtype=float))
 
 
@@ -146,7 +155,7 @@ class SlaveHalf(_Half):
             return zero, zero
         position = self._pd(master.x, master.xdot, x_s, xd_s)
         if not self.four_channel:
-            return position, np.zeros_like(position)
+            return position, _zero_channel(position.size)
         F_h_hat = -np.asarray(master.force, dtype=float)
         return position, self.gains.force_feedforward * F_h_hat
 

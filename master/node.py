@@ -206,7 +206,7 @@ class MasterNode(NodeBase):
         hal = self.hal
         if hal.state is LifecycleState.FAULT:
             return Flags.FAULT
-        flags = Flags.DEADMAN | Flags.ENGAGE_REQUEST if deadman else Flags.NONE
+        flags = LIVE_FLAGS if deadman else Flags.NONE  # DEADMAN | ENGAGE_REQUEST
         if deadman and self.always_held:
             # no person can release and press again: re-request after a while unanswered
             if slave_engaged or self._requested_since_ns is None:

@@ -47,13 +47,13 @@ from common.hal import Hal, HalError, LifecycleState, all_finite
 from common.link import PeerLink
 from common.mbfc import ModelBasedForceController, check_gains
 from common.messages import (
-    LIVE_FLAGS,
     Flags,
     MasterState,
     MessageError,
     Mode,
     SlaveState,
     StateEncoder,
+    is_live,
 )
 from common.node import NodeBase, PeerInput
 from common.passivity import CouplingPassivity
@@ -172,7 +172,7 @@ class SlaveNode(NodeBase):
                 age_ns=t_start - peer.newest_t_receive_ns,
                 round_trip_age_ns=peer.round_trip_age_ns(t_start),
                 delay_excess_ns=peer.delay_excess,
-                live_flags=master.flags & LIVE_FLAGS == LIVE_FLAGS,
+                live_flags=is_live(master.flags),
                 speed=math.hypot(*master.xdot),  # validated floats: finite, bounded
                 releases=peer.receiver.released, stream_id=peer.receiver.stream_id,
                 conflict=peer.conflict(t_start))
