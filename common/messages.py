@@ -383,6 +383,8 @@ def _check_wire(obj: object, kind: int, limits: Limits, dim: int | None) -> None
 
 
 def _to_kind(expected_kind: MessageKind | type[StateMessage]) -> int:
+    if type(expected_kind) is MessageKind:  # a Receiver's kind: the per-message case
+        return expected_kind
     if isinstance(expected_kind, type) and issubclass(expected_kind, StateMessage):
         return expected_kind.KIND
     return MessageKind(expected_kind)
@@ -456,6 +458,7 @@ class StateEncoder:
         if type(stream_id) is not int or not 1 <= stream_id <= _UINT64_MAX:
             raise ValueError(f"stream_id must be an integer in 1..2**64-1, got {stream_id!r}")
         self.kind = MessageKind(_to_kind(kind))
+        self._kind = int(self.kind)  # an IntEnum's .value is a Python-level property
         self.stream_id = stream_id
         self.limits = limits
         self.dim = dim
@@ -469,7 +472,7 @@ class StateEncoder:
         Raises:
             MessageError: the message is not valid (NaN, too large, wrong lengths, types).
         """
-        kind = self.kind.value
+        kind = self._kind
         wire = (SCHEMA_VERSION, kind, self.stream_id, seq, t_ns, *echo, int(mode), int(flags),
                 x, xdot, force, energy_out_J, energy_passed_J)
         _check_wire(wire, kind, self.limits, self.dim)
