@@ -49,6 +49,7 @@ __all__ = [
     "SCHEMA_VERSION",
     "NO_ECHO",
     "LIVE_FLAGS",
+    "is_live",
     "new_stream_id",
     "MAX_MESSAGE_BYTES",
     "MessageKind",
@@ -127,6 +128,13 @@ class Flags(IntFlag):
 
 LIVE_FLAGS = Flags.DEADMAN | Flags.ENGAGE_REQUEST
 """Both must be set in a master message for the slave to couple (or stay coupled)."""
+_LIVE_BITS = int(LIVE_FLAGS)
+
+
+def is_live(flags: int) -> bool:
+    """``flags`` carry both :data:`LIVE_FLAGS` (the test on plain ints: ``Flags``'s own
+    ``&`` is a Python-level call that builds a new member)."""
+    return int(flags) & _LIVE_BITS == _LIVE_BITS
 
 _KNOWN_FLAG_BITS = int(Flags.DEADMAN | Flags.ENGAGE_REQUEST | Flags.TORQUE_ON | Flags.FAULT)
 _FLAGS_BY_VALUE = tuple(Flags(value) for value in range(_KNOWN_FLAG_BITS + 1))
@@ -290,12 +298,51 @@ _TYPE_NAMES = {int: "integer", float: "float", str: "string", bytes: "binary", t
                dict: "map", bool: "bool", type(None): "nil", msgpack.ExtType: "extension"}
 
 
+def _floats_within(vector: tuple, limit: float) -> bool:
+    for value in vector:
+        if type(value) is not float or not -limit <= value <= limit:  # also false for NaN
+            return False
+    return True
+
+
+def _wire_valid(obj: object, kind: int, limits: Limits, dim: int | None) -> bool:
+    """Every check of :func:`_check_wire` in one pass, without telling which failed: the
+    common case, a valid message, at a third of the cost. Never true where
+    :func:`_check_wire` would raise (the same conditions, and-ed)."""
+    if type(obj) is not tuple or len(obj) != _N_FIELDS:
+        return False
+    (version, obj_kind, stream_id, seq, t_ns, echo_seq, echo_t_ns, echo_hold_ns, mode, flags,
+     x, xdot, force, energy_out, energy_in) = obj
+    if not (type(version) is int and version == SCHEMA_VERSION
+            and type(obj_kind) is int and obj_kind == kind
+            and type(stream_id) is int and 1 <= stream_id <= _UINT64_MAX
+            and type(seq) is int and 0 <= seq <= _UINT64_MAX
+            and type(t_ns) is int and 0 <= t_ns <= _INT64_MAX
+            and type(echo_seq) is int and NO_ECHO <= echo_seq <= _UINT64_MAX
+            and type(echo_t_ns) is int and 0 <= echo_t_ns <= _INT64_MAX
+            and type(echo_hold_ns) is int and 0 <= echo_hold_ns <= _INT64_MAX
+            and (echo_seq != NO_ECHO or not (echo_t_ns or echo_hold_ns))
+            and type(mode) is int and mode in _MODES_BY_VALUE
+            and type(flags) is int and 0 <= flags <= _KNOWN_FLAG_BITS
+            and not flags & ~_KNOWN_FLAG_BITS
+            and type(x) is tuple and type(xdot) is tuple and type(force) is tuple):
+        return False
+    n = len(x) if dim is None else dim
+    return (1 <= n <= limits.max_dim and len(x) == n and len(xdot) == n and len(force) == n
+            and _floats_within(x, limits.x_m) and _floats_within(xdot, limits.xdot_m_s)
+            and _floats_within(force, limits.force_N)
+            and type(energy_out) is float and -limits.energy_J <= energy_out <= limits.energy_J
+            and type(energy_in) is float and -limits.energy_J <= energy_in <= limits.energy_J)
+
+
 def _check_wire(obj: object, kind: int, limits: Limits, dim: int | None) -> None:
     """Validate an unpacked message (a tuple); raise MessageError.
 
     Error messages name types, lengths and integers only: an untrusted value is never
     formatted (a ``repr`` of a deeply nested array raises RecursionError).
     """
+    if _wire_valid(obj, kind, limits, dim):
+        return
     if type(obj) is not tuple:
         raise MessageError(Reason.TYPE, f"message must be an array, got {_type_name(obj)}")
     if not obj:
@@ -336,6 +383,8 @@ def _check_wire(obj: object, kind: int, limits: Limits, dim: int | None) -> None
 
 
 def _to_kind(expected_kind: MessageKind | type[StateMessage]) -> int:
+    if type(expected_kind) is MessageKind:  # a Receiver's kind: the per-message case
+        return expected_kind
     if isinstance(expected_kind, type) and issubclass(expected_kind, StateMessage):
         return expected_kind.KIND
     return MessageKind(expected_kind)
@@ -409,6 +458,7 @@ class StateEncoder:
         if type(stream_id) is not int or not 1 <= stream_id <= _UINT64_MAX:
             raise ValueError(f"stream_id must be an integer in 1..2**64-1, got {stream_id!r}")
         self.kind = MessageKind(_to_kind(kind))
+        self._kind = int(self.kind)  # an IntEnum's .value is a Python-level property
         self.stream_id = stream_id
         self.limits = limits
         self.dim = dim
@@ -422,7 +472,7 @@ class StateEncoder:
         Raises:
             MessageError: the message is not valid (NaN, too large, wrong lengths, types).
         """
-        kind = self.kind.value
+        kind = self._kind
         wire = (SCHEMA_VERSION, kind, self.stream_id, seq, t_ns, *echo, int(mode), int(flags),
                 x, xdot, force, energy_out_J, energy_passed_J)
         _check_wire(wire, kind, self.limits, self.dim)
@@ -754,7 +804,7 @@ class Receiver:
         self._newest_t_receive_ns = t_ns
         self._refused_since_ns, self._refused_run = None, 0
         self.counters.accepted += 1
-        if msg.flags & LIVE_FLAGS != LIVE_FLAGS:
+        if not is_live(msg.flags):
             self.released += 1
         return True
 
