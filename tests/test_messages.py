@@ -657,3 +657,59 @@ def test_rtt_none_without_echo() -> None:
 def test_messages_are_frozen() -> None:
     with pytest.raises(dataclasses.FrozenInstanceError):
         master().seq = 3  # type: ignore[misc]
+
+
+# --- the one-pass check against the detailed checks --------------------------------------------
+
+
+def _detailed_check_accepts(obj: object, kind: int) -> bool:
+    """What ``_check_wire``'s detailed checks (the ones that say why) decide, without the
+    one-pass fast path in front of them."""
+    from unittest import mock
+
+    import common.messages as messages
+
+    with mock.patch.object(messages, "_wire_valid", lambda *args: False):
+        try:
+            messages._check_wire(obj, kind, DEFAULT_LIMITS, None)
+        except MessageError:
+            return False
+    return True
+
+
+@settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(state_messages(), st.integers(0, 14), msgpack_objects)
+def test_the_one_pass_check_never_accepts_what_the_detailed_checks_refuse(
+        msg: MasterState | SlaveState, index: int, value: object) -> None:
+    from common.messages import _wire_valid
+
+    kind = int(msg.KIND)
+    replaced = wire(msg)
+    replaced[index] = value
+    obj = msgpack.unpackb(msgpack.packb(replaced), use_list=False)
+    if _wire_valid(obj, kind, DEFAULT_LIMITS, None):
+        assert _detailed_check_accepts(obj, kind), (index, value)
+    # a valid message takes the fast path (the common case it exists for), and is valid
+    valid = msgpack.unpackb(encode(msg), use_list=False)
+    assert _wire_valid(valid, kind, DEFAULT_LIMITS, None)
+    assert _detailed_check_accepts(valid, kind)
+
+
+EDGE_VALUES = (None, True, False, -1, 0, 1, 2, 3, 255, 2**63 - 1, 2**63, 2**64 - 1, -(2**63),
+               0.0, -0.0, 1.0, 1e300, -1e300, float("nan"), float("inf"), float("-inf"), "x",
+               b"x", [], [1.0], [0.0, 0.0], [0.0, 0.0, 0.0], [1e300, 0.0], [float("nan"), 0.0],
+               [1, 2], {})
+
+
+@pytest.mark.parametrize("index", range(15))
+def test_the_one_pass_check_agrees_with_the_detailed_checks_on_edge_values(index: int) -> None:
+    from common.messages import _wire_valid
+
+    for msg in (master(), master(echo_seq=NO_ECHO, echo_t_ns=0, echo_hold_ns=0)):
+        kind = int(msg.KIND)
+        for value in EDGE_VALUES:
+            replaced = wire(msg)
+            replaced[index] = value
+            obj = msgpack.unpackb(msgpack.packb(replaced), use_list=False)
+            if _wire_valid(obj, kind, DEFAULT_LIMITS, None):
+                assert _detailed_check_accepts(obj, kind), (index, value)
