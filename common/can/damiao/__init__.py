@@ -41,38 +41,16 @@ What the driver assumes, beyond the sources:
 
 from __future__ import annotations
 
-from common.can.damiao.codec import (
-    pack_command,
-    pack_feedback,
-    unpack_command,
-    unpack_feedback,
-)
-from common.can.damiao.driver import DamiaoConfig, DamiaoDrive, DamiaoReading
-from common.can.damiao.objects import (
-    CLEAR_ERROR,
-    DISABLE,
-    ENABLE,
-    MODEL_LIMITS,
-    SAVE_ZERO,
-    DamiaoLimits,
-    DamiaoTable,
-)
-from common.can.damiao.state import MotorState
+from common.can.damiao import codec, driver, objects, state
+from common.can.damiao.codec import *  # noqa: F403 - the package re-exports its modules
+from common.can.damiao.driver import *  # noqa: F403 - the package re-exports its modules
+from common.can.damiao.objects import *  # noqa: F403 - the package re-exports its modules
+from common.can.damiao.state import *  # noqa: F403 - the package re-exports its modules
 
+# each module declares its names once, in its own __all__
 __all__ = [
-    "CLEAR_ERROR",
-    "DISABLE",
-    "ENABLE",
-    "MODEL_LIMITS",
-    "SAVE_ZERO",
-    "DamiaoConfig",
-    "DamiaoDrive",
-    "DamiaoLimits",
-    "DamiaoReading",
-    "DamiaoTable",
-    "MotorState",
-    "pack_command",
-    "pack_feedback",
-    "unpack_command",
-    "unpack_feedback",
+    *objects.__all__,
+    *state.__all__,
+    *codec.__all__,
+    *driver.__all__,
 ]

@@ -68,64 +68,16 @@ is defined once, below):
 from __future__ import annotations
 
 from common.can.errors import DeviceAbsentError, DeviceProtocolError
-from common.can.mit.codec import (
-    MitCommand,
-    MitReply,
-    decode_temperature,
-    encode_temperature,
-    float_to_uint,
-    pack_command,
-    pack_reply,
-    uint_to_float,
-    unpack_command,
-    unpack_reply,
-)
-from common.can.mit.driver import (
-    DriveReading,
-    MitCounters,
-    MitDrive,
-    MitDriveConfig,
-)
-from common.can.mit.objects import (
-    ENTER_MOTOR_MODE,
-    ERROR_CODES,
-    EXIT_MOTOR_MODE,
-    FIELD_BITS,
-    MODEL_LIMITS,
-    POSITION_BITS,
-    REPLY_LENGTHS,
-    SET_ZERO,
-    SPECIAL_FRAMES,
-    MitLimits,
-    MitTable,
-)
+from common.can.mit import codec, driver, objects
+from common.can.mit.codec import *  # noqa: F403 - the package re-exports its modules
+from common.can.mit.driver import *  # noqa: F403 - the package re-exports its modules
+from common.can.mit.objects import *  # noqa: F403 - the package re-exports its modules
 
+# each module declares its names once, in its own __all__
 __all__ = [
-    "MitTable",
+    *objects.__all__,
+    *codec.__all__,
+    *driver.__all__,
     "DeviceAbsentError",
     "DeviceProtocolError",
-    "ENTER_MOTOR_MODE",
-    "ERROR_CODES",
-    "EXIT_MOTOR_MODE",
-    "FIELD_BITS",
-    "MODEL_LIMITS",
-    "MitLimits",
-    "POSITION_BITS",
-    "REPLY_LENGTHS",
-    "SET_ZERO",
-    "SPECIAL_FRAMES",
-    "MitCommand",
-    "MitReply",
-    "decode_temperature",
-    "encode_temperature",
-    "float_to_uint",
-    "pack_command",
-    "pack_reply",
-    "uint_to_float",
-    "unpack_command",
-    "unpack_reply",
-    "DriveReading",
-    "MitCounters",
-    "MitDrive",
-    "MitDriveConfig",
 ]
