@@ -33,34 +33,9 @@ import time
 from pathlib import Path
 
 import numpy as np
+from cpu_load import ForeignLoad  # this folder's (the script's own directory)
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def _cpu_ticks() -> tuple[int, int]:
-    """(busy, total) jiffies of the whole machine, from /proc/stat."""
-    fields = [int(v) for v in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
-    return sum(fields) - fields[3] - fields[4], sum(fields)
-
-
-def _own_ticks() -> int:
-    parts = Path(f"/proc/{os.getpid()}/stat").read_text().rsplit(")", 1)[1].split()
-    return sum(int(v) for v in parts[11:15])
-
-
-class ForeignLoad:
-    """The machine's busy share over a stretch, minus this process's own (in CPUs' worth:
-    1.0 = one core busy with other work)."""
-
-    def __init__(self) -> None:
-        self.busy0, self.total0 = _cpu_ticks()
-        self.own0 = _own_ticks()
-
-    def cores(self) -> float:
-        busy, total = _cpu_ticks()
-        own = _own_ticks() - self.own0
-        span = max(1, total - self.total0)
-        return (os.cpu_count() or 1) * max(0, busy - self.busy0 - own) / span
 
 
 def in_process(cycles: int) -> dict:
@@ -317,7 +292,7 @@ def main() -> int:
           f"CPU time per cycle p50 {r['hal_cpu_p50_us']:.0f} us, p99 {r['hal_cpu_p99_us']:.0f} us")
     load = ForeignLoad()
     r = result["inline"] = inline(args.cycles)
-    r["foreign_load_cores"] = load.cores()
+    r["foreign_load_cores"] = load.stop().cores
     print(f"in-process, devices served inline (their time subtracted): the HAL's own read+write "
           f"p50 {r['hal_own_p50_us']:.0f} us, p99 {r['hal_own_p99_us']:.0f} us over "
           f"{r['cycles']} cycles, {r['missed_replies']} missed replies")

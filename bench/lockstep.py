@@ -48,6 +48,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from cpu_load import ForeignLoad  # this folder's (the script's own directory)
 
 import sim.hal
 from common.model import load
@@ -60,20 +61,12 @@ ROOT = Path(__file__).resolve().parents[1]
 SPEC = experiments.RunSpec("position-position", True, "aluminum")
 
 
-def _machine_jiffies() -> tuple[int, int]:
-    """(busy, total) jiffies of the whole machine, from /proc/stat."""
-    fields = [int(v) for v in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
-    return sum(fields) - fields[3] - fields[4], sum(fields)
-
-
 class Measured:
     """Over a ``with`` block: wall-clock time, this process's CPU time, and the foreign CPU
-    load (share of all cores)."""
+    load (share of all cores, ``cpu_load.ForeignLoad``)."""
 
     def __enter__(self):
-        self._busy, self._total = _machine_jiffies()
-        t = os.times()
-        self._own = t.user + t.system + t.children_user + t.children_system
+        self._load = ForeignLoad()
         self._cpu0 = time.process_time()
         self._t0 = time.perf_counter()
         return self
@@ -81,11 +74,7 @@ class Measured:
     def __exit__(self, *exc):
         self.wall_s = time.perf_counter() - self._t0
         self.cpu_s = time.process_time() - self._cpu0
-        busy, total = _machine_jiffies()
-        t = os.times()
-        own_s = t.user + t.system + t.children_user + t.children_system - self._own
-        own = own_s * os.sysconf("SC_CLK_TCK")
-        self.foreign = max(0.0, (busy - self._busy - own) / max(1, total - self._total))
+        self.foreign = self._load.stop().foreign
         return False
 
 

@@ -42,6 +42,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from cpu_load import ForeignLoad  # this folder's (the script's own directory)
 
 from common.messages import Flags, MasterState, Mode, SlaveState, decode, encode, new_stream_id
 from common.recording import load as load_recording
@@ -54,38 +55,6 @@ LATE_S = 500e-6  # a deadline is met when its cycle starts less than this after 
 PERIOD_S = 1e-3
 FLOOR = Path(__file__).resolve().parent / "floor.py"
 REPO = Path(__file__).resolve().parent.parent
-
-
-# -- CPU load ------------------------------------------------------------------------------------
-def _machine_ticks() -> tuple[int, int, int]:
-    """(busy, steal, total) clock ticks of all CPUs since boot, from /proc/stat."""
-    fields = [int(v) for v in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
-    user, nice, system, idle, iowait, irq, softirq, steal = fields[:8]
-    busy = user + nice + system + irq + softirq
-    return busy, steal, busy + idle + iowait + steal
-
-
-def _own_ticks() -> int:
-    """This process's CPU time and its waited-for children's, in clock ticks."""
-    stat = Path("/proc/self/stat").read_text()
-    fields = stat[stat.rindex(")") + 2:].split()  # after "pid (comm) "
-    utime, stime, cutime, cstime = (int(v) for v in fields[11:15])
-    return utime + stime + cutime + cstime
-
-
-class LoadMeter:
-    """Foreign CPU load over a stretch of time (module docstring)."""
-
-    def __enter__(self) -> LoadMeter:
-        self._machine, self._own = _machine_ticks(), _own_ticks()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        busy, steal, total = (b - a for a, b in zip(self._machine, _machine_ticks(), strict=True))
-        own = _own_ticks() - self._own
-        self.foreign = max(0, busy - own) / total if total else 0.0  # share of all CPUs
-        self.own = own / total if total else 0.0
-        self.steal = steal / total if total else 0.0
 
 
 # -- one run of each -----------------------------------------------------------------------------
@@ -252,7 +221,7 @@ def main() -> int:
     for run in range(args.runs):
         order = ("floor", "project") if run % 2 == 0 else ("project", "floor")
         for what in order:
-            with LoadMeter() as load:
+            with ForeignLoad() as load:
                 if what == "floor":
                     r = run_floor(args.seconds, args.realtime)
                 else:

@@ -42,6 +42,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from cpu_load import ForeignLoad, process_ticks  # noqa: E402
+
 from common.config import NodeConfig  # noqa: E402
 from common.recording import Recording, RecordingOptions  # noqa: E402
 from common.rtloop import RateLoop  # noqa: E402
@@ -72,19 +74,6 @@ async def main(port):
 signal.signal(signal.SIGTERM, lambda *a: (print("received", count, flush=True), sys.exit(0)))
 asyncio.run(main(int(sys.argv[1])))
 """
-
-
-def _cpu() -> tuple[int, int]:
-    fields = [int(v) for v in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
-    return sum(fields) - fields[3] - fields[4], sum(fields)
-
-
-def _proc_cpu(pid: int) -> int:
-    try:
-        parts = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-        return int(parts[11]) + int(parts[12])
-    except (OSError, IndexError, ValueError):
-        return 0
 
 
 def _free_port() -> int:
@@ -134,13 +123,11 @@ def run_once(mode: str, seconds: float, tmp: Path) -> dict:
                 viewer.stdout.readline()  # subscribed
     pair.start()
     loop = RateLoop(lambda i, t: pair.step(), 1e-3, history=cycles, spin_s=50e-6)
-    busy0, total0 = _cpu()
-    self0 = _proc_cpu(os.getpid())
-    own0 = self0 + (0 if viewer is None else _proc_cpu(viewer.pid))
+    load = ForeignLoad([] if viewer is None else [viewer.pid])
+    self0 = process_ticks()
     stats = loop.run(duration_s=seconds)
-    busy1, total1 = _cpu()
-    self1 = _proc_cpu(os.getpid())
-    own1 = self1 + (0 if viewer is None else _proc_cpu(viewer.pid))
+    load.stop()
+    self1 = process_ticks()
     pair.close()
     received = None
     if viewer is not None:
@@ -154,8 +141,6 @@ def run_once(mode: str, seconds: float, tmp: Path) -> dict:
     window = min(stats.cycles, cycles)
     compute = loop._compute_ns[:window] / 1e3
     lateness = loop._lateness_ns[:window] / 1e3
-    ncpu = os.cpu_count() or 1
-    foreign = max(0.0, (busy1 - busy0) - (own1 - own0)) / max(1, total1 - total0)
     return {
         "mode": mode, "cycles": stats.cycles, "late": stats.late, "missed": stats.missed,
         "overruns": stats.overruns,
@@ -169,7 +154,7 @@ def run_once(mode: str, seconds: float, tmp: Path) -> dict:
         "dropped": sum(r.dropped for r in recs),
         "written": sum(r.written for r in recs),
         "live_received": received,
-        "foreign_load_cpus": foreign * ncpu,
+        "foreign_load_cpus": load.cores,
         # this process's CPU (loops, plant simulation and writer threads) per tick
         "process_cpu_us_per_tick": (self1 - self0) / os.sysconf("SC_CLK_TCK") * 1e6
         / max(1, stats.cycles),
@@ -226,13 +211,9 @@ def main(argv: list[str] | None = None) -> int:
         writer = []
         for run in range(args.runs):
             for mode in MODES[1:]:
-                busy0, total0 = _cpu()
-                own0 = _proc_cpu(os.getpid())
-                w = writer_cost(mode, 3000, Path(tmp))
-                busy1, total1 = _cpu()
-                w["foreign_load_cpus"] = max(0.0, (busy1 - busy0) - (_proc_cpu(os.getpid())
-                                                                    - own0)) / max(
-                    1, total1 - total0) * (os.cpu_count() or 1)
+                with ForeignLoad() as load:
+                    w = writer_cost(mode, 3000, Path(tmp))
+                w["foreign_load_cpus"] = load.cores
                 w["run"] = run
                 writer.append(w)
     print("\nwriter thread per node and cycle (us), median [min..max] over runs:")

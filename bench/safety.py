@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import subprocess
 import sys
 import tempfile
@@ -37,41 +36,14 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from cpu_load import ForeignLoad  # noqa: E402
+
 from common.messages import LIVE_FLAGS, Flags  # noqa: E402
 from sim.demo import free_port, start_process, stop_processes, wait_for_line  # noqa: E402
 from tests.peers import ScriptedMaster  # noqa: E402
 
 ENGAGED, HOLD = 1, 2  # slave.node.STATE_CODES
 RATES = (2000, 10000, 0)
-
-
-def _cpu() -> tuple[int, int]:
-    fields = [int(v) for v in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
-    return sum(fields) - fields[3] - fields[4], sum(fields)
-
-
-def _proc_cpu(pid: int) -> int:
-    try:
-        parts = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-        return int(parts[11]) + int(parts[12]) + int(parts[13]) + int(parts[14])
-    except (OSError, IndexError, ValueError):
-        return 0
-
-
-class Load:
-    """Foreign CPU load over a stretch of time: the machine's busy share minus the share of
-    the run's own processes (this one, the nodes, and the flooder's own CPU time)."""
-
-    def __init__(self, pids: list[int]) -> None:
-        self.pids = [os.getpid(), *pids]
-        self.busy0, self.total0 = _cpu()
-        self.own0 = sum(_proc_cpu(pid) for pid in self.pids)
-
-    def foreign(self, extra_cpu_s: float = 0.0) -> float:
-        busy1, total1 = _cpu()
-        own = sum(_proc_cpu(pid) for pid in self.pids) - self.own0
-        own += extra_cpu_s * os.sysconf("SC_CLK_TCK")
-        return max(0.0, (busy1 - self.busy0 - own) / max(1, total1 - self.total0))
 
 
 def _rt(realtime: bool, cpu: int) -> list[str]:
@@ -89,7 +61,7 @@ def flood_run(tmp: Path, flood_s: float, realtime: bool = False) -> dict:
         if not wait_for_line(tmp / "slave.log", "-> engaged", 60):
             raise RuntimeError("no engagement: " + (tmp / "slave.log").read_text()[-2000:])
         time.sleep(1.0)
-        load = Load([slave.pid, master.pid])
+        load = ForeignLoad([slave.pid, master.pid])
         t_floor = time.monotonic_ns()
         time.sleep(flood_s)
         floor = (t_floor, time.monotonic_ns())
@@ -98,7 +70,7 @@ def flood_run(tmp: Path, flood_s: float, realtime: bool = False) -> dict:
                                  cwd=ROOT, capture_output=True, text=True,
                                  timeout=60 + 4 * flood_s, check=True)
         windows = [json.loads(line) for line in flooder.stdout.splitlines()]
-        foreign = load.foreign(windows[-1]["cpu_s"])
+        foreign = load.stop().foreign  # the flooder, waited for, counts as this process's
     finally:
         stop_processes([master, slave])
     d = np.load(tmp / "slave.npz")
