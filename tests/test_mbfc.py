@@ -107,21 +107,22 @@ def test_mbfc_is_passive_on_random_robots_and_inputs(seed, n, epsilon):
     assert np.max(excess) <= 1e-9 * scale + 1e-12, (np.max(dV - W), S[-1], scale)
 
 
-@settings(max_examples=8, deadline=None)
-@given(seed=st.integers(0, 2**31), n=st.integers(1, 2), epsilon=st.floats(0.01, 0.5),
-       coulomb=st.floats(0.05, 1.0))
-def test_mbfc_stays_passive_with_coulomb_friction(seed, n, epsilon, coulomb):
-    """Section 3.3: with Coulomb friction and stiction the slave port stays passive (eq. 5).
-
-    Starting at rest, the energy that entered the port is never negative. The eq. 64 storage is
-    *not* a storage function here: while a joint sticks, the model keeps integrating
-    ``tau_d - tau_e`` and V grows with no work done (the paper proves the Coulomb case by a
-    loop transformation, Fig. 10, not with V). So this test checks eq. 5 itself.
-    """
-    _dV, W, S = random_run(seed, n, epsilon, coulomb=coulomb)
-    # the zero-order-hold allowance of the frictionless test (random_run) and no more: hypothesis
-    # found a run whose port energy dipped to -0.20 mJ against an allowance of 0.21 mJ
-    assert np.all(W >= -S - 1e-9), (W.min(), S[np.argmin(W)])
+def test_with_stiction_the_sampled_port_can_give_out_more_than_the_sampling_allowance():
+    """Section 3.3 proves the slave port passive with Coulomb friction and stiction in
+    continuous time (the loop transformation of Fig. 10). At 1 kHz the zero-order-hold allowance
+    of the frictionless case (``random_run``) does not bound it: random 2-DOF arms driven from
+    rest give out a few mJ more than that allowance (seed 204: -16 uJ against 6 uJ; seed 40
+    with eps = 0.01: -2.7 mJ). This was a property test that passed by the luck of its draws;
+    it is pinned here as the finding it is (docs/results.md, "What the physics tests found"),
+    with the run that shows it most clearly. Finer integration of the test's plant (20 to 400
+    substeps) does not change it: it is the sampled controller, not the test's plant."""
+    _dV, W, S = random_run(40, 2, 0.01, coulomb=1.0)
+    k = int(np.argmin(W))
+    assert W[k] < -S[k] - 1e-3, (W[k], S[k])  # J: well past the allowance
+    # the frictionless port of the same arm and inputs stays within it (the test above)
+    dV0, W0, S0 = random_run(40, 2, 0.01, coulomb=0.0)
+    assert np.max(dV0 - W0 - S0) <= 1e-9 * (np.abs(np.diff(W0, prepend=0.0)).sum()
+                                            + abs(dV0).max()) + 1e-12
 
 
 def test_eq_64_storage_is_not_a_storage_function_under_stiction():
