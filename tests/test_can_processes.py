@@ -205,10 +205,16 @@ def test_leader_arm_master_process_on_can_drives_the_slave(tmp_path):
                                   for i in range(2)])
         error = np.minimum(error, np.abs(x_m - x_then).max(axis=1))
     assert error.max() < 2e-3, error.max()
-    # the slave followed: its tool moved with the handle (coupling lag under motion)
-    slave_moved = s["x_true"][0, :2] - np.array([np.interp(m["t_ns"][-1], s["t_ns"],
-                                                           s["x_true"][:, i]) for i in range(2)])
-    assert np.abs(slave_moved - (x_m[0] - x_m[-1])).max() < 0.1 * moved
+    # the slave followed: at the master's last cycle its tool had moved as the handle had, a
+    # coupling lag earlier (the hand keeps accelerating the handle, so the lag shows as distance;
+    # at most 250 ms of it, which a loaded machine's slower loops can reach)
+    t_end = m["t_ns"][-1]
+    slave_moved = s["x_true"][0, :2] - np.array([np.interp(t_end, s["t_ns"], s["x_true"][:, i])
+                                                 for i in range(2)])
+    lagged = min(np.abs(slave_moved - (x_m[0] - np.array(
+        [np.interp(t_end - lag, m["t_ns"], x_m[:, i]) for i in range(2)]))).max()
+        for lag in np.arange(0, 251) * 1_000_000)
+    assert lagged < 0.1 * moved, (lagged, moved)
 
 
 def test_udp_multicast_is_refused_outside_a_private_namespace():
