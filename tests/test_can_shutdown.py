@@ -274,8 +274,8 @@ def test_a_hung_loop_leaves_the_drives_torque_free_within_the_consumer_time():
 
 def _hung_loop(rig):
     rig.start()
+    hung_at = time.monotonic()  # the loop's last cycle just ended: it hangs from here
     rig.spied()
-    hung_at = time.monotonic()
     deadline = hung_at + 1.0
     while time.monotonic() < deadline and any(
             d.power_state is PowerState.OPERATION_ENABLED for d in rig.drives):
