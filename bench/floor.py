@@ -39,7 +39,7 @@ import zenoh
 
 from common.messages import Flags, Mode, SlaveState, encode, new_stream_id
 from common.process import GIL_SWITCH_INTERVAL_S
-from common.rtloop import RateLoop, configure_realtime
+from common.rtloop import RateLoop, configure_realtime, pin_calling_thread
 from common.transport import Side, ZenohSettings, _Mailbox
 
 logger = logging.getLogger(__name__)
@@ -149,6 +149,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", required=True, help="per-cycle data (.npz)")
     parser.add_argument("--realtime-priority", type=int)
     parser.add_argument("--cpu", type=int, action="append")
+    parser.add_argument("--io-cpu", type=int, action="append")
     parser.add_argument("--lock-memory", action="store_true")
     parser.add_argument("--spin-us", type=float, default=50.0)
     args = parser.parse_args(argv)
@@ -159,13 +160,15 @@ def main(argv: list[str] | None = None) -> int:
     settings = ZenohSettings.for_side(side, listen=listen, connect=connect)
     sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
     configure_realtime(priority=args.realtime_priority, lock_memory=args.lock_memory,
-                       cpus=args.cpu)
+                       cpus=args.io_cpu or args.cpu)
     session = zenoh.open(settings.to_config())
     try:
         node = FloorNode(side, session, capacity=int(args.seconds * 1000) + 2000)
         node.seconds = args.seconds
         loop = RateLoop(node.step, 0.001, history=2000, spin_s=args.spin_us * 1e-6)
         node.loop = loop
+        if args.io_cpu:  # as the nodes: the loop alone on its CPU, the session's threads not
+            pin_calling_thread(args.cpu)
         print(f"floor {side.value} up", flush=True)
         # a backstop: a peer that never comes must not leave the process running
         stats = loop.run(duration_s=args.seconds + WARMUP_S + 60.0)

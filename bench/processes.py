@@ -58,10 +58,13 @@ REPO = Path(__file__).resolve().parent.parent
 
 
 # -- one run of each -----------------------------------------------------------------------------
-def rt_args(realtime: bool, cpu: int) -> list[str]:
+def rt_args(realtime: bool, cpu: int, io_cpu: int | None = None) -> list[str]:
+    """The real-time options of one side: SCHED_FIFO 50, pinned to ``cpu``, memory locked;
+    with ``io_cpu``, Zenoh's threads on that CPU and the loop alone on ``cpu``."""
     if not realtime:
         return []
-    return ["--realtime-priority", "50", "--cpu", str(cpu), "--lock-memory"]
+    io = [] if io_cpu is None else ["--io-cpu", str(io_cpu)]
+    return ["--realtime-priority", "50", "--cpu", str(cpu), *io, "--lock-memory"]
 
 
 def deadlines(deadline_ns: np.ndarray, lateness_ns: np.ndarray, seconds: float) -> dict:
@@ -77,16 +80,16 @@ def pct(values: np.ndarray, q: float) -> float:
     return float(np.percentile(values, q)) if values.size else float("nan")
 
 
-def run_floor(seconds: float, realtime: bool) -> dict:
+def run_floor(seconds: float, realtime: bool, slave_io_cpu: int | None = None) -> dict:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     with tempfile.TemporaryDirectory(prefix="twoport-floor-") as tmp:
         out = {side: Path(tmp) / f"{side}.npz" for side in ("slave", "master")}
         procs = []
         try:
-            for side, cpu in (("slave", 1), ("master", 0)):
+            for side, cpu, io in (("slave", 1, slave_io_cpu), ("master", 0, None)):
                 procs.append(subprocess.Popen(
                     [sys.executable, str(FLOOR), side, "--endpoint", endpoint, "--seconds",
-                     str(seconds), "--out", str(out[side]), *rt_args(realtime, cpu)],
+                     str(seconds), "--out", str(out[side]), *rt_args(realtime, cpu, io)],
                     cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True))
                 if side == "slave":
                     time.sleep(0.5)
@@ -102,14 +105,17 @@ def run_floor(seconds: float, realtime: bool) -> dict:
     w = d.pop("window")
     oneway = s["oneway_ns"][w]
     oneway = oneway[oneway >= 0] / 1e3
+    back = m["oneway_ns"][m["oneway_ns"] >= 0] / 1e3  # the master's measured window
     step = s["step_ns"][w] / 1e3
     return {**d, "oneway_p50_us": pct(oneway, 50), "oneway_p99_us": pct(oneway, 99),
+            "oneway_s2m_p50_us": pct(back, 50),
             "lost_m2s": int(s["lost"]), "lost_s2m": int(m["lost"]),
             "compute_p50_us": pct(step, 50), "compute_no_hal_p50_us": pct(step, 50)}
 
 
-def run_project(seconds: float, realtime: bool, out: Path) -> dict:
-    summary = run_demo(seconds, out, extra_slave=rt_args(realtime, 1),
+def run_project(seconds: float, realtime: bool, out: Path,
+                slave_io_cpu: int | None = None) -> dict:
+    summary = run_demo(seconds, out, extra_slave=rt_args(realtime, 1, slave_io_cpu),
                        extra_master=rt_args(realtime, 0))
     s = load_recording(out / "slave.mcap")  # the demo records MCAP (docs/recording.md)
     t_engaged = s["t_ns"][np.flatnonzero(s["state"] == 1)[0]]
@@ -126,8 +132,11 @@ def run_project(seconds: float, realtime: bool, out: Path) -> dict:
     no_hal = total - phases[:, 0] - phases[:, 3]
     oneway = s["oneway_ns"][w]
     oneway = oneway[oneway >= 0] / 1e3
+    m = load_recording(out / "master.mcap")
+    back = m["oneway_ns"][(m["t_ns"] >= t_engaged) & (m["oneway_ns"] >= 0)] / 1e3
     msgs = summary["messages"]
     return {**d, "oneway_p50_us": pct(oneway, 50), "oneway_p99_us": pct(oneway, 99),
+            "oneway_s2m_p50_us": pct(back, 50),
             "lost_m2s": int(msgs["slave_received"]["lost_in_transit"]),
             "lost_s2m": int(msgs["master_received"]["lost_in_transit"]),
             "compute_p50_us": pct(total, 50), "compute_no_hal_p50_us": pct(no_hal, 50),
@@ -182,6 +191,7 @@ METRICS = (  # key, label, format
     ("missed", "slave deadlines missed", "{:.0f}"),
     ("oneway_p50_us", "one-way master->slave p50 (us)", "{:.0f}"),
     ("oneway_p99_us", "one-way master->slave p99 (us)", "{:.0f}"),
+    ("oneway_s2m_p50_us", "one-way slave->master p50 (us)", "{:.0f}"),
     ("lost_m2s", "lost in transit master->slave", "{:.0f}"),
     ("lost_s2m", "lost in transit slave->master", "{:.0f}"),
     ("compute_p50_us", "slave compute per cycle p50 (us)", "{:.0f}"),
@@ -213,6 +223,9 @@ def main() -> int:
     parser.add_argument("--realtime", action="store_true",
                         help="SCHED_FIFO 50, mlockall, slave on CPU 1 and master on CPU 0 "
                         "(root or CAP_SYS_NICE)")
+    parser.add_argument("--slave-io-cpu", type=int, metavar="N",
+                        help="with --realtime: the slave's Zenoh threads on CPU N, its loop "
+                        "alone on CPU 1 (--io-cpu), for the floor's slave too")
     parser.add_argument("--out", default="out/bench-processes")
     parser.add_argument("--json", help="also write the results to this file")
     args = parser.parse_args()
@@ -223,9 +236,9 @@ def main() -> int:
         for what in order:
             with ForeignLoad() as load:
                 if what == "floor":
-                    r = run_floor(args.seconds, args.realtime)
+                    r = run_floor(args.seconds, args.realtime, args.slave_io_cpu)
                 else:
-                    r = run_project(args.seconds, args.realtime, out)
+                    r = run_project(args.seconds, args.realtime, out, args.slave_io_cpu)
             r["met_pct"] = 100.0 * r["met"] / r["deadlines"]
             r["foreign_load_pct"] = 100.0 * load.foreign
             r["steal_pct"] = 100.0 * load.steal
@@ -259,6 +272,7 @@ def main() -> int:
     if args.json:
         Path(args.json).write_text(json.dumps(json_safe(
             {"runs": args.runs, "seconds": args.seconds, "realtime": args.realtime,
+             "slave_io_cpu": args.slave_io_cpu,
              "cpus": os.cpu_count(), "results": results, "codec": codec}), indent=2) + "\n")
     return 0
 

@@ -30,7 +30,7 @@ from common import cli, recording
 from common import hal as hal_registry
 from common.config import ConfigError
 from common.robots import add_robot_arguments, load_node_setup, robot_key
-from common.rtloop import RateLoop, configure_realtime
+from common.rtloop import RateLoop, configure_realtime, pin_calling_thread
 from common.transport import ConfigError as TransportConfigError  # noqa: I001
 from common.transport import Link, Side, TransportError, ZenohSettings, add_zenoh_arguments
 
@@ -126,6 +126,9 @@ def build_parser(side: str) -> argparse.ArgumentParser:
     parser.add_argument("--cpu", type=int, action="append", metavar="N",
                         help="pin the process (the loop and Zenoh's threads) to this CPU "
                         "(repeatable)")
+    parser.add_argument("--io-cpu", type=int, action="append", metavar="N",
+                        help="with --cpu: Zenoh's threads (and the process's others) on this "
+                        "CPU instead, the loop alone on --cpu (repeatable)")
     parser.add_argument("--lock-memory", action="store_true", help="mlockall (needs privilege)")
     parser.add_argument("--spin-us", type=float, default=50.0, metavar="US",
                         help="busy-wait this long before each deadline (default: %(default)s; "
@@ -272,9 +275,12 @@ def _run(side, node_class, parser, args, phase) -> int:
     # Before the Zenoh session opens: its threads inherit the policy, affinity and memory lock
     # (the threads that exist already are set one by one), so none of the process's threads
     # is left at normal priority on another CPU (common.rtloop.configure_realtime).
+    # With --io-cpu they start there instead, and the loop's thread moves to --cpu (_serve).
+    if args.io_cpu and not args.cpu:
+        parser.error("--io-cpu needs --cpu (the loop's CPU)")
     try:
         configure_realtime(priority=args.realtime_priority, lock_memory=args.lock_memory,
-                           cpus=args.cpu)
+                           cpus=args.io_cpu or args.cpu)
     except ValueError as exc:  # a priority out of range, no CPU
         parser.error(str(exc))
     link = node = None
@@ -325,6 +331,8 @@ def _serve(side, config, args, hal, link, node, loop, settings, phase) -> int:
             phase["now"] = "running"
             waiting = PeerWaitNotice(Side(side), link, settings)
             waiting.start()
+            if args.io_cpu:  # every other thread has started on the I/O CPUs
+                pin_calling_thread(args.cpu)
             try:
                 loop.run(duration_s=args.duration)
             finally:

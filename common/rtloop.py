@@ -26,6 +26,11 @@ whole process, warning once and going on where it is not permitted. Call it befo
 starts its other threads (before ``zenoh.open``): threads inherit their creator's policy and
 affinity, and the threads that exist already (the interpreter's, a maths library's) are set
 one by one, so no thread of the process is left at normal priority on another CPU.
+
+The loop can have a CPU of its own (:func:`pin_calling_thread`): the process is pinned to the
+I/O CPUs before the session opens, so Zenoh's threads start there, and the loop's thread then
+moves to its CPU. A Zenoh thread then never waits for the loop to finish a cycle (at equal
+SCHED_FIFO priorities on one CPU a thread runs until it blocks), nor the loop for it.
 """
 
 from __future__ import annotations
@@ -49,6 +54,7 @@ __all__ = [
     "RateLoop",
     "RealtimeSetup",
     "configure_realtime",
+    "pin_calling_thread",
     "process_threads",
 ]
 
@@ -352,6 +358,27 @@ def _apply_to_threads(what: str, apply: Callable[[int], object], failures: list[
     if refused:
         failures.append(f"{what}: refused for {refused} of the process's other threads")
     return True
+
+
+def pin_calling_thread(cpus: Iterable[int]) -> frozenset[int] | None:
+    """Pin the calling thread (the loop's) to ``cpus``, leaving the process's other threads
+    where they are (module docstring). Returns the affinity now in force, or ``None`` when it
+    was refused (one warning; the loop then runs where the process runs).
+
+    Raises:
+        ValueError: ``cpus`` is empty.
+    """
+    requested = frozenset(cpus)
+    if not requested:
+        raise ValueError("cpus must name at least one CPU")
+    tid = threading.get_native_id()
+    try:
+        os.sched_setaffinity(tid, requested)
+    except (OSError, AttributeError) as exc:
+        logger.warning("real-time setup incomplete, the loop's thread not pinned to %s: %s",
+                       sorted(requested), getattr(exc, "strerror", None) or exc)
+        return None
+    return frozenset(os.sched_getaffinity(tid))
 
 
 def configure_realtime(

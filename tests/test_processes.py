@@ -267,6 +267,8 @@ def test_bad_arguments_exit_2_with_a_message(tmp_path):
         ["--hal", "sim", "--config", str(bad_config)],
         ["--hal", "sim", "--listen", "127.0.0.1:7447"],  # no protocol
         ["--hal", "sim", "--environment", "granite", "--listen", "tcp/127.0.0.1:1"],
+        ["--hal", "sim", "--io-cpu", "0"],  # Zenoh's CPU without the loop's
+        ["--hal", "sim", "--cpu", "0", "--io-cpu", "x"],
     ]
     for args in cases:
         result = subprocess.run([sys.executable, "-m", "slave", *args], cwd=ROOT,

@@ -322,3 +322,22 @@ def test_configure_realtime_rejects_invalid_requests() -> None:
         configure_realtime(priority=1000)
     with pytest.raises(ValueError):
         configure_realtime(cpus=[])
+
+
+def test_pin_calling_thread_moves_only_that_thread(monkeypatch: pytest.MonkeyPatch,
+                                                   caplog: pytest.LogCaptureFixture) -> None:
+    calls: list[tuple[int, frozenset[int]]] = []
+    monkeypatch.setattr(os, "sched_setaffinity", lambda tid, cpus: calls.append((tid, cpus)))
+    monkeypatch.setattr(os, "sched_getaffinity", lambda tid: {1})
+    assert rtloop.pin_calling_thread([1]) == frozenset({1})
+    assert calls == [(threading.get_native_id(), frozenset({1}))]
+    with pytest.raises(ValueError, match="at least one CPU"):
+        rtloop.pin_calling_thread([])
+
+    def denied(*_args: object) -> None:
+        raise PermissionError(errno.EPERM, os.strerror(errno.EPERM))
+
+    monkeypatch.setattr(os, "sched_setaffinity", denied)
+    with caplog.at_level(logging.WARNING, logger="common.rtloop"):
+        assert rtloop.pin_calling_thread([1]) is None
+    assert "loop's thread not pinned to [1]" in caplog.text
