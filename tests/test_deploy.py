@@ -56,6 +56,7 @@ RT_FLAGS_WITH_VALUE = {
     "--record",
     "--realtime-priority",
     "--cpu",
+    "--io-cpu",
     "--spin-us",
     "--log-level",
 }
@@ -602,6 +603,8 @@ def test_env_file_fits_its_unit(side: str) -> None:
     assert int(service["CPUSchedulingPriority"]) < priority <= int(service["LimitRTPRIO"])
     cpus = {int(c) for c in args["--cpu"]}
     assert cpus and cpus <= {int(c) for c in service["CPUAffinity"].split()}
+    io_cpus = {int(c) for c in args.get("--io-cpu", [])}  # Zenoh's threads off the loop's CPU
+    assert io_cpus <= {int(c) for c in service["CPUAffinity"].split()} and not io_cpus & cpus
     assert "--lock-memory" in args  # LimitMEMLOCK=infinity is there for it
     assert "--zenoh-config" not in args and "--hal" not in args  # ExecStart, TWOPORT_HAL
     env = read_env(SYSTEMD_DIR / f"{side}.env")
