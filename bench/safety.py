@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import subprocess
 import sys
 import tempfile
@@ -46,14 +47,32 @@ ENGAGED, HOLD = 1, 2  # slave.node.STATE_CODES
 RATES = (2000, 10000, 0)
 
 
-def _rt(realtime: bool, cpu: int) -> list[str]:
-    return ["--realtime-priority", "40", "--cpu", str(cpu)] if realtime else []
+IO_CPU: int | None = None  # --slave-io-cpu: the slave's Zenoh threads apart from its loop
+
+
+def _rt(realtime: bool, cpu: int, side: str = "master") -> list[str]:
+    if not realtime:
+        return []
+    io = ["--io-cpu", str(IO_CPU)] if side == "slave" and IO_CPU is not None else []
+    return ["--realtime-priority", "40", "--cpu", str(cpu), *io]
+
+
+def hold_reasons(log: Path) -> dict[str, int]:
+    """How often the slave left ENGAGED, by the supervisor's reason (its log lines)."""
+    reasons: dict[str, int] = {}
+    for line in log.read_text(errors="replace").splitlines():
+        if "supervisor engaged -> " in line:
+            reason = line.split("supervisor engaged -> ", 1)[1]
+            reason = re.sub(r"[0-9.]+ ms", "N ms", reason)  # one key per kind of reason
+            reasons[reason] = reasons.get(reason, 0) + 1
+    return reasons
 
 
 def flood_run(tmp: Path, flood_s: float, realtime: bool = False) -> dict:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     slave = start_process("slave", ["--hal", "sim", "--listen", endpoint, "--duration", "120",
-                                    "--record", str(tmp / "slave.npz"), *_rt(realtime, 1)],
+                                    "--record", str(tmp / "slave.npz"),
+                                    *_rt(realtime, 1, "slave")],
                           tmp / "slave.log")
     master = start_process("master", ["--hal", "sim", "--connect", endpoint, "--duration",
                                       "120", *_rt(realtime, 0)], tmp / "master.log")
@@ -88,7 +107,8 @@ def flood_run(tmp: Path, flood_s: float, realtime: bool = False) -> dict:
               "received": status["received"], "accepted": status["accepted"],
               "rejected": status["rejected_total"],
               "adds_up": status["received"] == status["accepted"] + status["rejected_total"],
-              "alive": slave.returncode == 0}
+              "alive": slave.returncode == 0,
+              "left_engaged": hold_reasons(tmp / "slave.log")}
     for w in windows:
         name = f"{int(w['rate'])}/s" if w["rate"] else "max"
         result[name] = {"engaged": engaged(w["t0"], w["t1"]), "sent_per_s": w["achieved"]}
@@ -99,7 +119,8 @@ def release_run(tmp: Path, releases: int, realtime: bool = False) -> dict:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     peer = ScriptedMaster(endpoint, flags=Flags.ENGAGE_REQUEST).start()  # released at first
     slave = start_process("slave", ["--hal", "sim", "--listen", endpoint, "--duration", "120",
-                                    "--record", str(tmp / "release.npz"), *_rt(realtime, 1)],
+                                    "--record", str(tmp / "release.npz"),
+                                    *_rt(realtime, 1, "slave")],
                           tmp / "release.log")
     marks = []
     try:
@@ -148,8 +169,13 @@ def main() -> int:
     parser.add_argument("--realtime", action="store_true",
                         help="both loops SCHED_FIFO 40 on CPUs 1 and 0, as the deploy units run "
                         "them (root)")
+    parser.add_argument("--slave-io-cpu", type=int, metavar="N",
+                        help="with --realtime: the slave's Zenoh threads on CPU N, its loop "
+                        "alone on CPU 1 (--io-cpu)")
     parser.add_argument("--json", metavar="FILE")
     args = parser.parse_args()
+    global IO_CPU
+    IO_CPU = args.slave_io_cpu
     runs = []
     for i in range(args.runs):
         with tempfile.TemporaryDirectory(prefix="twoport-safety-") as tmp:
@@ -171,6 +197,12 @@ def main() -> int:
         if name != "floor":
             line += f"   sent {spread([r[name]['sent_per_s'] for r in runs], ',.0f')} /s"
         print(line)
+    left: dict[str, int] = {}
+    for r in runs:
+        for reason, count in r["left_engaged"].items():
+            left[reason] = left.get(reason, 0) + count
+    for reason, count in sorted(left.items(), key=lambda kv: -kv[1]):
+        print(f"  left ENGAGED {count:>5} x    {reason}")
     print(f"  counters add up            {all(r['adds_up'] for r in runs)}; slave alive "
           f"{all(r['alive'] for r in runs)}")
     delays = [d for r in runs for d in r["release_to_hold_ms"]]
