@@ -40,9 +40,15 @@ class ControlConfig:
     epsilon: float = 0.01  # MBFC model-mass margin, M_r = (1+epsilon) M
     force_feedback: float = 1.0  # 4-channel C_2
     force_feedforward: float = 1.0  # 4-channel C_3
+    # the slave only: how far its cycle may move per period to bring the master's messages
+    # into the middle of its idle time (us; common.rtloop.PhaseAligner); 0 turns it off
+    phase_align_us: float = 2.0
 
     def validate(self, key: str = "control") -> None:
         check(self.period > 0, f"{key}.period", "must be > 0")
+        check(0 <= self.phase_align_us <= self.period * 1e5, f"{key}.phase_align_us",
+              f"must be in [0, {self.period * 1e5:g}] (a tenth of the period), "
+              f"got {self.phase_align_us!r}")
         check(self.kv > 0, f"{key}.kv", "must be > 0")
         check(self.kp >= 0 and self.kd >= 0, key, "kp and kd must be >= 0")
 

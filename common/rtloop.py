@@ -6,6 +6,10 @@ rate does not drift with the time the callback takes. Before each deadline the l
 ``spin_s`` before it, then busy-waits the rest (``spin_s=0`` sleeps all the way, saving a core
 for some jitter).
 
+:meth:`RateLoop.shift` moves the deadlines after the current cycle's by a bounded step, so a
+node can bring its cycle into phase with a peer's messages (:class:`PhaseAligner`) without
+ever changing a period by more than that step.
+
 When a cycle starts a whole period or more after its deadline, the deadlines that already passed
 are skipped (counted in ``missed``) and the cycle runs for the latest passed deadline; the loop
 never runs a burst of catch-up cycles. ``cycle_index`` is the index of the deadline, so it jumps
@@ -51,6 +55,7 @@ logger = logging.getLogger(__name__)
 
 __all__ = [
     "LoopStats",
+    "PhaseAligner",
     "RateLoop",
     "RealtimeSetup",
     "configure_realtime",
@@ -144,6 +149,7 @@ class RateLoop:
         self._sleep = sleep
         self._stop_event = threading.Event()
         self._running = False
+        self._shift_ns = 0  # added to the next period once (shift), then cleared
         self._lateness_ns = np.zeros(history, dtype=np.int64)
         self._compute_ns = np.zeros(history, dtype=np.int64)
         self._reset_counters()
@@ -167,6 +173,16 @@ class RateLoop:
     def stop(self) -> None:
         """Ask the running (or the next) :meth:`run` to return before its next cycle."""
         self._stop_event.set()
+
+    def shift(self, delta_ns: int, limit_ns: int) -> int:
+        """Move every deadline after the current cycle's by ``delta_ns`` (later if positive),
+        at most ``limit_ns`` either way (at most a tenth of the period); call it from ``step``.
+        The next period is that much longer or shorter, the ones after it are the period again.
+        Returns the shift applied."""
+        limit = max(0, min(int(limit_ns), self.period_ns // 10))
+        applied = max(-limit, min(limit, int(delta_ns)))
+        self._shift_ns = applied
+        return applied
 
     def run(self, max_cycles: int | None = None, duration_s: float | None = None) -> LoopStats:
         """Run until :meth:`stop`, ``max_cycles`` callbacks, or ``duration_s`` of deadlines.
@@ -249,7 +265,8 @@ class RateLoop:
                 self._overruns += 1
             self._cycles += 1
             index += 1
-            deadline += period
+            deadline += period + self._shift_ns
+            self._shift_ns = 0
 
             if collect_every is not None:
                 if self._cycles % collect_every == 0:
@@ -358,6 +375,67 @@ def _apply_to_threads(what: str, apply: Callable[[int], object], failures: list[
     if refused:
         failures.append(f"{what}: refused for {refused} of the process's other threads")
     return True
+
+
+class PhaseAligner:
+    """Brings a loop's cycle into phase with a peer's periodic messages: each arrives in the
+    middle of the loop's idle time, neither while a cycle computes (its receive would wait for
+    the cycle's end, on one CPU, and its use for the next cycle) nor just before a deadline
+    (where jitter would push it into the cycle).
+
+    Feed it, per cycle, the lead of a newly taken message (its cycle's deadline less its
+    arrival, ns; the message arrived in the idle time before that deadline or, when it came
+    while the previous cycle computed, as that cycle ended) and the cycle's compute time. Each
+    ``window`` messages it takes the median lead and the median compute, and asks for the
+    shift that puts the lead at half the idle time, ``(period - compute) / 2`` (half of that
+    shift: the leads of the next window are measured while it is being taken); :meth:`step`
+    returns, per cycle, the part of that shift a loop may take (``slew_ns``), for
+    :meth:`RateLoop.shift`. Leads outside ``(0, period]`` (a message older than a period, a
+    clock jump) are not counted.
+
+    Args:
+        period_ns: the loop's period.
+        slew_ns: most a deadline may move per cycle (ns); 0 turns the aligner off.
+        window: messages per estimate.
+    """
+
+    def __init__(self, period_ns: int, slew_ns: int, window: int = 64):
+        if window < 1:
+            raise ValueError(f"window must be >= 1, got {window}")
+        if not 0 <= slew_ns <= period_ns // 10:
+            raise ValueError(f"slew_ns must be in 0..{period_ns // 10}, got {slew_ns}")
+        self.period_ns, self.slew_ns = period_ns, slew_ns
+        self._leads = np.zeros(window, dtype=np.int64)
+        self._computes = np.zeros(window, dtype=np.int64)
+        self._n = 0
+        self.pending_ns = 0  # the shift still to take (negative: deadlines earlier)
+        self.target_lead_ns: int | None = None  # half the idle time, at the last estimate
+        self.lead_ns: int | None = None  # the median lead at the last estimate
+        self.shifted_ns = 0  # all the shift taken so far
+
+    def step(self, lead_ns: int | None, compute_ns: int) -> int:
+        """One cycle: ``lead_ns`` of the message it took (``None``: none new), the compute
+        time of a cycle (ns). Returns the shift for this cycle (ns, within ``slew_ns``)."""
+        if self.slew_ns == 0:
+            return 0
+        if lead_ns is not None and 0 < lead_ns <= self.period_ns and compute_ns > 0:
+            i = self._n
+            self._leads[i], self._computes[i] = lead_ns, compute_ns
+            self._n = i + 1
+            if self._n == self._leads.size:
+                self._n = 0
+                self.lead_ns = int(np.median(self._leads))
+                compute = min(int(np.median(self._computes)), self.period_ns)
+                self.target_lead_ns = (self.period_ns - compute) // 2
+                # a lead too long: the deadlines come too late after the arrivals, move
+                # them earlier (and the other way round)
+                self.pending_ns = (self.target_lead_ns - self.lead_ns) // 2  # half: no overshoot
+        if self.pending_ns == 0:
+            return 0
+        step = max(-self.slew_ns, min(self.slew_ns, self.pending_ns))
+        self.pending_ns -= step
+        self.shifted_ns += step
+        return step
 
 
 def pin_calling_thread(cpus: Iterable[int]) -> frozenset[int] | None:

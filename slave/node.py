@@ -19,6 +19,11 @@ Each cycle, on its absolute deadline:
 7. the :class:`~common.messages.SlaveState` message, and the status message at
    ``status_rate_hz``.
 
+Under a real-time loop the slave moves its deadlines, by at most ``control.phase_align_us``
+per period, until the master's messages arrive in the middle of its idle time
+(``common.rtloop.PhaseAligner``): never while a cycle computes, when the receive would wait
+for the cycle's end and the message for the next cycle.
+
 With ``--record``, each cycle's compute time is split into phases (``phase_ns``): HAL read;
 kinematics, receive, supervisor and law; MBFC; HAL write (the sim HAL steps its plant here);
 accounting, encode and publish. ``prev_step_ns`` is the previous cycle's whole step, its status
@@ -57,6 +62,7 @@ from common.messages import (
 )
 from common.node import NodeBase, PeerInput
 from common.passivity import CouplingPassivity
+from common.rtloop import PhaseAligner
 from common.teleop import PeerSignals, make_law
 from slave.supervisor import MasterView, SlaveSupervisor, SupervisorState
 
@@ -124,6 +130,7 @@ class SlaveNode(NodeBase):
         self.record_topics = recording.slave_topics(self.model.nv, self.m)
         self.recorder: recording.Recording | None = None
         self._prev_step_ns = -1  # the previous cycle's whole step, its recording included
+        self.phase = PhaseAligner(round(c.period * 1e9), round(c.phase_align_us * 1e3))
 
     # -- start-up ---------------------------------------------------------------------------
     def start(self) -> None:
@@ -163,8 +170,16 @@ class SlaveNode(NodeBase):
         J_task = J[axes]
 
         peer = self.peer
+        taken = peer.taken
         oneway, rtt = peer.poll()  # the mailbox keeps only the newest accepted message
         master = peer.newest
+        loop = self.loop
+        if loop is not None and self.phase.slew_ns:  # a real-time loop: into the master's phase
+            shift = self.phase.step(
+                t_deadline_ns - peer.newest_t_receive_ns if peer.taken != taken else None,
+                self._prev_step_ns)
+            if shift:
+                loop.shift(shift, self.phase.slew_ns)
         if master is None:
             view = MasterView(conflict=peer.conflict(t_start))
         else:
@@ -297,7 +312,7 @@ class SlaveNode(NodeBase):
                 peer_passed_J=np.nan if master is None else master.energy_passed_J,
                 passivity_active=sup.passivity_active, prev_step_ns=self._prev_step_ns,
             )
-            self._prev_step_ns = self.clock() - t_start
+        self._prev_step_ns = self.clock() - t_start
 
     # -- status --------------------------------------------------------------------------------
     def status(self) -> dict:
@@ -318,5 +333,10 @@ class SlaveNode(NodeBase):
                 "out": self.peer.newest.energy_out_J},
             "messages": self.peer.counters(),
             "loop": self.loop_stats(),
+            "phase_align": {"shifted_us": self.phase.shifted_ns / 1e3,
+                            "lead_us": None if self.phase.lead_ns is None
+                            else self.phase.lead_ns / 1e3,
+                            "target_lead_us": None if self.phase.target_lead_ns is None
+                            else self.phase.target_lead_ns / 1e3},
             "recording": None if self.recorder is None else self.recorder.counters(),
         }
