@@ -30,7 +30,10 @@ due, and SYNC), after which it calls ``sync_sent`` on a ``uses_sync`` drive; eve
 HAL receives is offered to ``on_frame``; ``sample_ready`` says the device has answered since
 its last command or request, ``reading()`` gives the sample and ``fault`` the latched fault.
 A sensor's cycle: ``request_frames()``, then the same ``on_frame`` / ``sample_ready`` /
-``reading()`` / ``fault``.
+``reading()`` / ``fault``. Every cycle the HAL takes the sample as plain values,
+``joint_sample()`` of a drive and ``wrench_sample()`` of a sensor: by default they are read
+from ``reading()``; a device whose reading costs more to build than these values overrides
+them, with ``reading()``'s bookkeeping (what ``fresh`` means, what the call clears).
 
 Set-up and shut-down: ``configure(timeout_s)`` (blocking; the device checks it is there and
 sets itself up), ``enable()`` and ``disable()`` (the frames to send now, the rest travels in
@@ -44,7 +47,7 @@ from __future__ import annotations
 
 import importlib
 from abc import ABC, abstractmethod
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from importlib.metadata import entry_points
 from typing import TYPE_CHECKING, Any, ClassVar
 
@@ -143,6 +146,11 @@ class CyclicSensor(CyclicDevice):
     def request_frames(self) -> list[can.Message]:
         """The frames that ask for this cycle's sample (sent through the HAL's counted send)."""
 
+    def wrench_sample(self) -> tuple[bool, Sequence[float]]:
+        """``(fresh, wrench_sensor)`` of :meth:`reading` (module docstring)."""
+        r = self.reading()
+        return r.fresh, r.wrench_sensor
+
 
 class CyclicDrive(CyclicDevice):
     """One joint's drive on a CAN bus, as the CAN HAL runs it (module docstring)."""
@@ -183,6 +191,11 @@ class CyclicDrive(CyclicDevice):
     def applied_torque_joint_Nm(self) -> float:
         """The joint torque the last :meth:`command_frames` makes the drive apply (after the
         drive's clip and its encoding's quantization)."""
+
+    def joint_sample(self) -> tuple[bool, float, float]:
+        """``(fresh, position_rad, velocity_rad_s)`` of :meth:`reading` (module docstring)."""
+        r = self.reading()
+        return r.fresh, r.position_rad, r.velocity_rad_s
 
     def sync_sent(self) -> None:  # noqa: B027 - optional hook
         """The HAL has just sent the SYNC this drive acts on (``uses_sync`` drives)."""

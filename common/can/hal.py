@@ -101,19 +101,34 @@ def wrench_sensor_to_tool(wrench_sensor, R_tool_sensor: np.ndarray,
         f_T   = R f_S
         tau_T = R tau_S + p x f_T
     """
-    fx, fy, fz, tx, ty, tz = np.asarray(wrench_sensor, dtype=float).tolist()
-    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = np.asarray(R_tool_sensor,
-                                                                   dtype=float).tolist()
-    px, py, pz = np.asarray(p_tool_sensor, dtype=float).tolist()
-    # plain float arithmetic: np.cross on 3-vectors costs ~40 us, more than the whole bus
-    # exchange of a cycle (bench/can_hal.py)
-    f0 = r00 * fx + r01 * fy + r02 * fz
-    f1 = r10 * fx + r11 * fy + r12 * fz
-    f2 = r20 * fx + r21 * fy + r22 * fz
-    return np.array([f0, f1, f2,
-                     r00 * tx + r01 * ty + r02 * tz + py * f2 - pz * f1,
-                     r10 * tx + r11 * ty + r12 * tz + pz * f0 - px * f2,
-                     r20 * tx + r21 * ty + r22 * tz + px * f1 - py * f0])
+    mounting = _Mounting(np.asarray(R_tool_sensor, dtype=float).tolist(),
+                         np.asarray(p_tool_sensor, dtype=float).tolist())
+    return np.array(mounting.to_tool(np.asarray(wrench_sensor, dtype=float).tolist()))
+
+
+class _Mounting:
+    """The sensor's mounting as plain floats, for :func:`wrench_sensor_to_tool` once per cycle
+    (np.cross on 3-vectors costs ~40 us, more than the whole bus exchange of a cycle)."""
+
+    __slots__ = ("R", "p")
+
+    def __init__(self, R_tool_sensor, p_tool_sensor):
+        self.R = tuple(tuple(float(x) for x in row) for row in R_tool_sensor)
+        self.p = tuple(float(x) for x in p_tool_sensor)
+
+    def to_tool(self, wrench_sensor) -> list[float]:
+        """``[f_T, tau_T]`` of ``wrench_sensor = [f_S, tau_S]`` (six floats; see
+        :func:`wrench_sensor_to_tool`)."""
+        fx, fy, fz, tx, ty, tz = wrench_sensor
+        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = self.R
+        px, py, pz = self.p
+        f0 = r00 * fx + r01 * fy + r02 * fz
+        f1 = r10 * fx + r11 * fy + r12 * fz
+        f2 = r20 * fx + r21 * fy + r22 * fz
+        return [f0, f1, f2,
+                r00 * tx + r01 * ty + r02 * tz + py * f2 - pz * f1,
+                r10 * tx + r11 * ty + r12 * tz + pz * f0 - px * f2,
+                r20 * tx + r21 * ty + r22 * tz + px * f1 - py * f0]
 
 
 class _HardwareFile:
@@ -216,13 +231,18 @@ class CanSlaveHal(_HardwareFile, Hal):
         self._cycle_error_frames = 0
         self._error_cycles = 0  # consecutive cycles with error frames
         self.unclaimed_frames = 0
-        self._route: dict[int, object] = {}  # CAN id -> its one device (_route_frames)
+        # CAN id -> the on_frame of the one device that uses it (_route_frames)
+        self._route: dict[int, object] = {}
+        # every device that answers each cycle, with its bus: drives, then the sensor
+        self._cyclic: list[tuple[CyclicDrive | CyclicSensor, can.BusABC]] = []
+        self._sync_drives: list[CyclicDrive] = []  # the drives that act on their bus's SYNC
         ft = self.hw.ft_sensor
-        self._R_tool_sensor = np.eye(3) if ft is None else rotation_rpy(ft.mounting_rpy)
-        self._p_tool_sensor = np.zeros(3) if ft is None else np.array(ft.mounting_xyz)
-        self._last_q = np.full(self.n, np.nan)
-        self._last_v = np.zeros(self.n)
-        self._last_wrench = np.zeros(6)
+        self._mounting = _Mounting(np.eye(3) if ft is None else rotation_rpy(ft.mounting_rpy),
+                                   (0.0, 0.0, 0.0) if ft is None else ft.mounting_xyz)
+        # the last joint state and wrench (tool frame) received, as plain floats
+        self._last_q = [math.nan] * self.n
+        self._last_v = [0.0] * self.n
+        self._last_wrench = [0.0] * 6
 
     # -- lifecycle hooks ---------------------------------------------------------------------
     def _on_configure(self) -> None:
@@ -257,11 +277,14 @@ class CanSlaveHal(_HardwareFile, Hal):
         except (HalError, ValueError, can.CanError) as exc:
             for drive in self.drives:  # configured so far: detach them (none is enabled)
                 drive.close()
-            self.drives, self._drive_buses, self.sensor, self._sync_buses = [], [], None, []
-            self._route = {}
+            self._forget_devices()
             self._close_buses()
             raise HalError(f"CAN HAL: {exc}") from exc
         self._route_frames()
+        self._cyclic = list(zip(self.drives, self._drive_buses, strict=True))
+        if self.sensor is not None:
+            self._cyclic.append((self.sensor, self._sensor_bus))
+        self._sync_drives = [drive for drive in self.drives if drive.uses_sync]
         logger.info("CAN HAL configured: %d drives, %s\n%s", len(self.drives),
                     "F/T sensor" if self.sensor else "no F/T sensor",
                     format_loads(self.loads, 1.0 / self.period))
@@ -380,9 +403,12 @@ class CanSlaveHal(_HardwareFile, Hal):
             drive.close()
         if self.sensor is not None:
             self.sensor.close()
-        self.drives, self._drive_buses, self.sensor, self._sync_buses = [], [], None, []
-        self._route = {}
+        self._forget_devices()
         self._close_buses()
+
+    def _forget_devices(self) -> None:
+        self.drives, self._drive_buses, self.sensor, self._sync_buses = [], [], None, []
+        self._route, self._cyclic, self._sync_drives = {}, [], []
 
     def _close_buses(self) -> None:
         for bus in self._opened:
@@ -405,8 +431,8 @@ class CanSlaveHal(_HardwareFile, Hal):
     def _cycle_frames(self, tau: np.ndarray) -> np.ndarray:
         """Send each drive its frame; returns the joint torques the frames command, as the
         drives will apply them (after their encoding's quantization)."""
-        for drive, bus, torque in zip(self.drives, self._drive_buses, tau, strict=True):
-            for msg in drive.command_frames(float(torque)):
+        for drive, bus, torque in zip(self.drives, self._drive_buses, tau.tolist(), strict=True):
+            for msg in drive.command_frames(torque):
                 self._send(bus, msg)
         return np.array([d.applied_torque_joint_Nm for d in self.drives])
 
@@ -421,15 +447,16 @@ class CanSlaveHal(_HardwareFile, Hal):
         for dev, table in devices:
             for can_id in device_class(table).can_ids(table, self.hw):
                 owners.setdefault(can_id, []).append(dev)
-        self._route = {can_id: devs[0] for can_id, devs in owners.items() if len(devs) == 1}
+        self._route = {can_id: devs[0].on_frame for can_id, devs in owners.items()
+                       if len(devs) == 1}
 
     def _dispatch(self, msg: can.Message) -> None:
         if msg.is_error_frame:
             self.error_frames += 1
             self._cycle_error_frames += 1
             return
-        device = self._route.get(msg.arbitration_id)
-        if device is not None and device.on_frame(msg):
+        on_frame = self._route.get(msg.arbitration_id)
+        if on_frame is not None and on_frame(msg):
             return
         for drive in self.drives:
             if drive.on_frame(msg):
@@ -464,11 +491,9 @@ class CanSlaveHal(_HardwareFile, Hal):
         """A bus with a device that has not sent this cycle's sample (None: all answered).
         A sample is: CiA 402, TPDO1 and TPDO2 since the last reading; MIT, a reply since the
         last command; ATI, both gauge frames since the request."""
-        for drive, bus in zip(self.drives, self._drive_buses, strict=True):
-            if not drive.sample_ready:
+        for device, bus in self._cyclic:
+            if not device.sample_ready:
                 return bus
-        if self.sensor is not None and not self.sensor.sample_ready:
-            return self._sensor_bus
         return None
 
     def _sync_and_collect(self, timeout_s: float) -> None:
@@ -490,9 +515,8 @@ class CanSlaveHal(_HardwareFile, Hal):
         for name, drive_class in self._sync_buses:  # the heartbeat when due, and the SYNC
             for msg in drive_class.bus_cycle_frames(self.hw, heartbeat):
                 self._send(self.buses[name], msg)
-        for drive in self.drives:
-            if drive.uses_sync:
-                drive.sync_sent()
+        for drive in self._sync_drives:
+            drive.sync_sent()
         if self.sensor is not None:
             for msg in self.sensor.request_frames():
                 self._send(self._sensor_bus, msg)
@@ -500,12 +524,12 @@ class CanSlaveHal(_HardwareFile, Hal):
 
     def _read(self, t_ns: int) -> HalReading:
         self._sync_and_collect(self.reply_timeout_s)
-        q, v = self._last_q.copy(), self._last_v.copy()
+        q, v = self._last_q, self._last_v
         for i, drive in enumerate(self.drives):
-            r = drive.reading()
+            fresh, position, velocity = drive.joint_sample()
             name = self.drive_configs[i].joint
-            if r.fresh:
-                q[i], v[i] = r.position_rad, r.velocity_rad_s
+            if fresh:
+                q[i], v[i] = position, velocity
                 self._misses[name] = 0
             else:
                 self.missed_replies += 1
@@ -514,12 +538,10 @@ class CanSlaveHal(_HardwareFile, Hal):
                     self.fault(f"{name}: no reply for {self._misses[name]} cycles")
             if drive.fault:
                 self.fault(drive.fault)
-        wrench = self._last_wrench.copy()
         if self.sensor is not None:
-            r = self.sensor.reading()
-            if r.fresh:
-                wrench = wrench_sensor_to_tool(r.wrench_sensor, self._R_tool_sensor,
-                                               self._p_tool_sensor)
+            fresh, wrench_sensor = self.sensor.wrench_sample()
+            if fresh:
+                self._last_wrench = self._mounting.to_tool(wrench_sensor)
                 self._misses["ft_sensor"] = 0
             else:
                 self.missed_replies += 1
@@ -537,9 +559,9 @@ class CanSlaveHal(_HardwareFile, Hal):
                            f"row ({self.error_frames} in all)")
         else:
             self._error_cycles = 0
-        self._last_q, self._last_v, self._last_wrench = q, v, wrench
-        return HalReading(t_ns=t_ns, t_sample_ns=t_ns, q=q, v=v, wrench_sensor=wrench,
-                          state=self.state, fault_reason=self.fault_reason)
+        return HalReading(t_ns=t_ns, t_sample_ns=t_ns, q=np.array(q), v=np.array(v),
+                          wrench_sensor=np.array(self._last_wrench), state=self.state,
+                          fault_reason=self.fault_reason)
 
     def _write(self, t_ns: int, tau: np.ndarray) -> np.ndarray:
         return self._cycle_frames(tau)

@@ -41,6 +41,7 @@ __all__ = [
     "frame_id",
     "gauge_request",
     "gauges_to_wrench",
+    "wrench_from_gauges",
     "is_saturated",
     "matrix_row_request",
     "request",
@@ -209,8 +210,20 @@ def gauges_to_wrench(gauges: Sequence[float], matrix: np.ndarray, cpf: float, cp
     force/torque unit, so the result is in those units (per N and per N m: N and N m).
     ``bias`` (gauge counts) is subtracted first.
     """
-    g = np.asarray(gauges, dtype=float)
-    if bias is not None:
-        g = g - np.asarray(bias, dtype=float)
-    scale = np.array([cpf, cpf, cpf, cpt, cpt, cpt], dtype=float)
-    return (np.asarray(matrix, dtype=float) @ g) / scale
+    return np.array(wrench_from_gauges(
+        gauges, np.asarray(matrix, dtype=float).tolist(), (cpf, cpf, cpf, cpt, cpt, cpt),
+        None if bias is None else np.asarray(bias, dtype=float).tolist()))
+
+
+def wrench_from_gauges(gauges: Sequence[float], rows: Sequence[Sequence[float]],
+                       scale: Sequence[float],
+                       bias: Sequence[float] | None = None) -> list[float]:
+    """:func:`gauges_to_wrench` on plain floats, as the driver runs it for every sample (numpy's
+    calls cost more than the 36 products on six values): ``rows`` are the matrix's rows,
+    ``scale`` the F/T counts per unit of each axis (``cpf`` three times, then ``cpt``)."""
+    if bias is None:
+        g0, g1, g2, g3, g4, g5 = gauges
+    else:
+        g0, g1, g2, g3, g4, g5 = (g - b for g, b in zip(gauges, bias, strict=True))
+    return [(m0 * g0 + m1 * g1 + m2 * g2 + m3 * g3 + m4 * g4 + m5 * g5) / per_unit
+            for (m0, m1, m2, m3, m4, m5), per_unit in zip(rows, scale, strict=True)]

@@ -18,12 +18,12 @@ from common.can.ati.codec import (
     decode_unit_codes,
     frame_id,
     gauge_request,
-    gauges_to_wrench,
     is_saturated,
     matrix_row_request,
     request,
     set_calibration_request,
     status_errors,
+    wrench_from_gauges,
 )
 from common.can.ati.objects import (
     _GAUGE_A,
@@ -141,12 +141,17 @@ class AtiFtSensor(CyclicSensor):
         self.force_unit: str | None = None
         self.torque_unit: str | None = None
         self._cpf_si = self._cpt_si = math.nan  # F/T counts per N, per N m
+        # the calibration as plain floats, for every sample (wrench_from_gauges)
+        self._matrix_rows: list[list[float]] = []
+        self._per_unit: tuple[float, ...] = ()
         self._ids = {frame_id(config.base_id, op): op for op in range(16)}
-        self._bias = np.zeros(6)
+        self._gauge_request = gauge_request(config.base_id)  # the same frame every cycle
+        self._bias: tuple[float, ...] = (0.0,) * 6
         self._pending_a: tuple[int, int, int, int] | None = None  # status, g0, g2, g4
         self._gauges: tuple[int, ...] | None = None
         self._status = 0
-        self._wrench = np.full(6, math.nan)
+        self._saturated = False  # of the newest sample (is_saturated)
+        self._wrench: list[float] = [math.nan] * 6
         self._fresh = False
         self._tare_wanted = 0
         self._tare_sum = np.zeros(6)
@@ -200,6 +205,8 @@ class AtiFtSensor(CyclicSensor):
         self.torque_unit, nm_per_unit = TORQUE_UNITS[torque_code]
         self._cpf_si = cpf / n_per_unit
         self._cpt_si = cpt / nm_per_unit
+        self._matrix_rows = matrix.tolist()
+        self._per_unit = (self._cpf_si,) * 3 + (self._cpt_si,) * 3
         self._pending_a = None
         logger.info("%s: serial %s, calibration %d, %d counts/%s, %d counts/%s", self._who,
                     self.serial_number, index, cpf, self.force_unit, cpt, self.torque_unit)
@@ -210,7 +217,7 @@ class AtiFtSensor(CyclicSensor):
         self._require_configured()
         self._fresh = False
         self._pending_a = None
-        return [gauge_request(self.config.base_id)]
+        return [self._gauge_request]
 
     def on_frame(self, msg: can.Message) -> bool:
         """Take a received frame; True if it is on this sensor's ids (used or counted bad)."""
@@ -245,21 +252,20 @@ class AtiFtSensor(CyclicSensor):
 
     def reading(self) -> FtReading:
         """The newest sample (see :class:`FtReading`)."""
-        gauges = self._gauges
-        return FtReading(
-            wrench_sensor=self._wrench.copy(),
-            status=self._status,
-            fresh=self._fresh,
-            saturated=gauges is not None and is_saturated(gauges, self._status),
-        )
+        return FtReading(wrench_sensor=np.array(self._wrench), status=self._status,
+                         fresh=self._fresh, saturated=self._saturated)
+
+    def wrench_sample(self) -> tuple[bool, list[float]]:
+        """``(fresh, wrench_sensor)`` of :meth:`reading`, as plain floats (the HAL's cycle)."""
+        return self._fresh, self._wrench
 
     @property
     def fault(self) -> str | None:
         """Why the newest sample must not be trusted (status error bits, saturation), or None."""
-        if self._gauges is None:
+        if self._gauges is None or (self._status == 0 and not self._saturated):
             return None
         problems = status_errors(self._status & ~STATUS_GAUGE_SATURATION)
-        if is_saturated(self._gauges, self._status):
+        if self._saturated:
             problems.insert(0, "gauge saturated (overload)")
         if not problems:
             return None
@@ -311,27 +317,27 @@ class AtiFtSensor(CyclicSensor):
     @property
     def bias_gauges(self) -> np.ndarray:
         """The software bias (gauge counts) subtracted before the matrix."""
-        return self._bias.copy()
+        return np.array(self._bias)
 
     def clear_tare(self) -> None:
-        self._bias = np.zeros(6)
+        self._bias = (0.0,) * 6
         self._tare_wanted = 0
 
     # -- helpers -----------------------------------------------------------------------------------
     def _sample(self, gauges: tuple[int, ...], status: int) -> None:
         self.counters.samples += 1
         self._gauges, self._status = gauges, status
-        good = status == 0 and not is_saturated(gauges, status)
-        if self.taring and good:
+        self._saturated = is_saturated(gauges, status)
+        if self.taring and status == 0 and not self._saturated:
             self._tare_sum += gauges
             self._tare_count += 1
             if not self.taring:
-                self._bias = self._tare_sum / self._tare_count
+                self._bias = tuple((self._tare_sum / self._tare_count).tolist())
                 self._tare_wanted = 0
                 logger.info("%s: tared on %d samples, bias %s", self._who, self._tare_count,
                             np.round(self._bias, 1))
-        self._wrench = gauges_to_wrench(gauges, self.calibration_matrix, self._cpf_si,
-                                        self._cpt_si, self._bias)
+        self._wrench = wrench_from_gauges(gauges, self._matrix_rows, self._per_unit,
+                                          self._bias)
         self._fresh = True
 
     def _require_configured(self) -> None:

@@ -202,12 +202,14 @@ def max_torque_permille(config: DriveConfig) -> int:
     return min(_INT16_MAX, math.floor(limit + 1e-6))
 
 
-def joint_torque_to_permille(config: DriveConfig, torque_joint_Nm: float) -> tuple[int, float]:
+def joint_torque_to_permille(config: DriveConfig, torque_joint_Nm: float, *,
+                             bound: int | None = None) -> tuple[int, float]:
     """Target torque 0x6071 for a joint torque, and the joint torque that it actually commands.
 
     The joint torque is clipped to ``torque_limit`` first, converted to the motor
     (``direction / gear_ratio``), rounded to per mille of ``rated_torque`` and clipped to
-    :func:`max_torque_permille` (so rounding never exceeds the limit, and it fits an i16).
+    :func:`max_torque_permille` (so rounding never exceeds the limit, and it fits an i16);
+    ``bound``: that value, when the caller keeps it (the driver, every cycle).
 
     Raises:
         ValueError: ``torque_joint_Nm`` is NaN or infinite.
@@ -217,7 +219,8 @@ def joint_torque_to_permille(config: DriveConfig, torque_joint_Nm: float) -> tup
     clipped = min(max(torque_joint_Nm, -config.torque_limit), config.torque_limit)
     torque_motor_Nm = config.direction * clipped / config.gear_ratio
     permille = round(1000.0 * torque_motor_Nm / config.rated_torque)
-    bound = max_torque_permille(config)
+    if bound is None:
+        bound = max_torque_permille(config)
     permille = min(max(permille, -bound), bound)
     return permille, permille_to_joint_torque(config, permille)
 

@@ -77,6 +77,10 @@ __all__ = [
 
 # -- driver ------------------------------------------------------------------------------------
 
+# SYNC carries no data: one frame, sent every cycle on every CiA 402 bus (python-can's
+# interfaces copy or serialize a frame in send and keep no reference to it)
+_SYNC = sync_frame()
+
 
 @dataclass(frozen=True)
 class EmcyRecord:
@@ -177,10 +181,9 @@ class Cia402Drive(CyclicDrive):
     @classmethod
     def bus_cycle_frames(cls, hw, heartbeat: bool) -> list[can.Message]:
         """The HAL's heartbeat (when due), then the SYNC the drives act on."""
-        frames = [sync_frame()]
         if heartbeat:
-            frames.insert(0, heartbeat_frame(hw.heartbeat.node_id, NmtState.OPERATIONAL))
-        return frames
+            return [heartbeat_frame(hw.heartbeat.node_id, NmtState.OPERATIONAL), _SYNC]
+        return [_SYNC]
 
     @classmethod
     def from_hardware(cls, table: Cia402Table, hw, bus: can.BusABC, network,
@@ -213,7 +216,13 @@ class Cia402Drive(CyclicDrive):
             raise ValueError(f"{config.name}: node id already on this canopen network")
         self._node = canopen.RemoteNode(config.node_id, cia402_object_dictionary(config.node_id))
         self._network.add_node(self._node)
-        self._ids = cob_ids(config.node_id)
+        self._ids = ids = cob_ids(config.node_id)
+        # what each of this node's ids carries to the host: one dict look-up per frame
+        self._frame_handlers = {
+            ids["tpdo1"]: self._on_tpdo1, ids["tpdo2"]: self._on_tpdo2,
+            ids["tpdo3"]: self._on_tpdo3, ids["emcy"]: self._on_emcy,
+            ids["heartbeat"]: self._on_heartbeat, ids["sdo_tx"]: self._on_sdo_response}
+        self._rpdo1_id = ids["rpdo1"]
         self._max_permille = max_torque_permille(config)
         # 0x606C units per motor rev/s: from the config, or ("si") from 0x60A9 at configure
         self.velocity_units_per_rps: float | None = config.velocity_scale_per_rps
@@ -608,7 +617,8 @@ class Cia402Drive(CyclicDrive):
         """
         self._require_configured("command_frames")
         try:
-            permille, commanded = joint_torque_to_permille(self.config, torque_joint_Nm)
+            permille, commanded = joint_torque_to_permille(self.config, torque_joint_Nm,
+                                                           bound=self._max_permille)
         except ValueError:
             self.counters.refused += 1
             self._applied_torque_joint_Nm = 0.0
@@ -621,7 +631,7 @@ class Cia402Drive(CyclicDrive):
         self._last_controlword = controlword
         self._applied_torque_joint_Nm = commanded
         self.counters.cycles += 1
-        return [can.Message(arbitration_id=self._ids["rpdo1"], is_extended_id=False,
+        return [can.Message(arbitration_id=self._rpdo1_id, is_extended_id=False,
                             data=encode_rpdo1(controlword, permille))]
 
     @property
@@ -739,33 +749,23 @@ class Cia402Drive(CyclicDrive):
     def _on_frame(self, msg: can.Message) -> bool:
         if msg.is_error_frame or msg.is_extended_id:
             return False
-        can_id = msg.arbitration_id
-        ids = self._ids
-        if can_id not in (ids["tpdo1"], ids["tpdo2"], ids["tpdo3"], ids["emcy"],
-                          ids["heartbeat"], ids["sdo_tx"]):
+        handler = self._frame_handlers.get(msg.arbitration_id)
+        if handler is None:
             return False
         if msg.is_remote_frame:
             self.counters.garbage += 1
-            return True
-        data = bytes(msg.data)
-        if can_id == ids["tpdo1"]:
-            self._on_tpdo1(data)
-        elif can_id == ids["tpdo2"]:
-            self._on_tpdo2(data)
-        elif can_id == ids["tpdo3"]:
-            self._on_tpdo3(data)
-        elif can_id == ids["emcy"]:
-            self._on_emcy(data)
-        elif can_id == ids["heartbeat"]:
-            self._on_heartbeat(msg, data)
-        elif len(data) != SDO_LENGTH:
-            self.counters.garbage += 1
         else:
-            self.counters.sdo_responses += 1
-            self._network.notify(can_id, bytearray(data), msg.timestamp)
+            handler(msg, bytes(msg.data))
         return True
 
-    def _on_tpdo1(self, data: bytes) -> None:
+    def _on_sdo_response(self, msg: can.Message, data: bytes) -> None:
+        if len(data) != SDO_LENGTH:
+            self.counters.garbage += 1
+            return
+        self.counters.sdo_responses += 1
+        self._network.notify(msg.arbitration_id, bytearray(data), msg.timestamp)
+
+    def _on_tpdo1(self, msg: can.Message, data: bytes) -> None:
         try:
             statusword, position_counts = decode_tpdo1(data)
         except ValueError:
@@ -800,7 +800,7 @@ class Cia402Drive(CyclicDrive):
             self._goal = _Goal.DISABLED
             self._enabled_reached = False
 
-    def _on_tpdo2(self, data: bytes) -> None:
+    def _on_tpdo2(self, msg: can.Message, data: bytes) -> None:
         try:
             velocity_units, torque_permille = decode_tpdo2(data)
         except ValueError:
@@ -819,7 +819,7 @@ class Cia402Drive(CyclicDrive):
             self._latch_fault(f"{self.config.name}: joint velocity {velocity:.3g} rad/s beyond "
                               f"the limit {self.config.velocity_limit:.3g} rad/s")
 
-    def _on_tpdo3(self, data: bytes) -> None:
+    def _on_tpdo3(self, msg: can.Message, data: bytes) -> None:
         try:
             inputs = decode_tpdo3(data)
         except ValueError:
@@ -830,7 +830,7 @@ class Cia402Drive(CyclicDrive):
             self._digital_inputs = inputs
             self._digital_inputs_sync = self._syncs
 
-    def _on_emcy(self, data: bytes) -> None:
+    def _on_emcy(self, msg: can.Message, data: bytes) -> None:
         try:
             code, register, vendor = decode_emcy(data)
         except ValueError:
@@ -862,20 +862,26 @@ class Cia402Drive(CyclicDrive):
             self._bootup.set()
         self._network.notify(msg.arbitration_id, bytearray(data), msg.timestamp)
 
-    def reading(self) -> DriveReading:
-        """The joint state the drive last reported; ``fresh`` is True when TPDO1 and TPDO2 both
-        arrived since the previous call (the flags are cleared here)."""
+    def joint_sample(self) -> tuple[bool, float, float]:
+        """``(fresh, position_rad, velocity_rad_s)`` of :meth:`reading`, with its bookkeeping
+        (the flags are cleared): what the HAL takes every cycle."""
         config = self.config
         position = (math.nan if self._position_counts is None
                     else counts_to_joint_angle(config, self._position_counts))
         velocity = (math.nan if self._velocity_units is None or self.velocity_units_per_rps
                     is None else velocity_units_to_joint(config, self._velocity_units,
                                                          self.velocity_units_per_rps))
+        new = self._new
+        fresh = new[1] and new[2]  # the joint state; TPDO3 is kept apart
+        new[1] = new[2] = new[3] = False
+        return fresh, position, velocity
+
+    def reading(self) -> DriveReading:
+        """The joint state the drive last reported; ``fresh`` is True when TPDO1 and TPDO2 both
+        arrived since the previous call (the flags are cleared here)."""
+        fresh, position, velocity = self.joint_sample()
         torque = (math.nan if self._torque_permille is None
-                  else permille_to_joint_torque(config, self._torque_permille))
-        fresh = self._new[1] and self._new[2]  # the joint state; TPDO3 is kept apart
-        for number in self._new:
-            self._new[number] = False
+                  else permille_to_joint_torque(self.config, self._torque_permille))
         return DriveReading(position_rad=position, velocity_rad_s=velocity, torque_Nm=torque,
                             statusword=self._statusword, state=self._state, fresh=fresh,
                             emcy=self._last_emcy, nmt_state=self._nmt_state)

@@ -79,13 +79,25 @@ _STATE_CODING = (
 
 _FAULT_STATES = (PowerState.FAULT, PowerState.FAULT_REACTION_ACTIVE)
 
+# Every mask of the coding lies within these bits, so the state is a function of them alone.
+_STATE_BITS = 0x006F
+assert all(mask & ~_STATE_BITS == 0 for mask, _, _ in _STATE_CODING)
 
-def statusword_to_state(statusword: int) -> PowerState:
-    """The power state a statusword 0x6041 reports (UNKNOWN for a pattern of no state)."""
+
+def _decode_state(statusword: int) -> PowerState:
     for mask, value, state in _STATE_CODING:
         if statusword & mask == value:
             return state
     return PowerState.UNKNOWN
+
+
+# the table above, looked up once per pattern of the state bits (a TPDO1 per drive per cycle)
+_STATE_OF_BITS = tuple(_decode_state(bits) for bits in range(_STATE_BITS + 1))
+
+
+def statusword_to_state(statusword: int) -> PowerState:
+    """The power state a statusword 0x6041 reports (UNKNOWN for a pattern of no state)."""
+    return _STATE_OF_BITS[statusword & _STATE_BITS]
 
 
 def controlword_for(command: PowerCommand) -> int:
