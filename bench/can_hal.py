@@ -12,10 +12,14 @@ their time subtracted: the HAL's own read + write (its code and python-can ``vir
 network namespace this script creates; the HAL runs a 1 kHz loop and reports the fraction of
 cycles whose exchange (SYNC, all replies, commands) completed within the 1 ms period.
 
-The inline run also measures the floor: the same frames (recorded from one of its cycles)
-sent and received through python-can ``virtual`` alone, with no HAL code, in the same run;
-the ratio HAL own / floor is what issue 12's target (<= 2) reads. The machine's CPU load from
-other processes during the run (``/proc/stat`` minus this process) is printed with it.
+The inline run also measures the floor: the frames of one of the HAL's steady cycles (copied
+as they passed) sent again through python-can ``virtual`` alone, with no HAL code, on the same
+buses to the same emulators served the same way (their time subtracted), each HAL cycle
+followed by a floor cycle; the ratio HAL own / floor is what issue 12's target (<= 2) reads.
+The floor first measured, with the recorded replies replayed and no emulator running between
+the calls (so python-can's calls run with the caches the HAL's run does not have), is printed
+after it for comparison. The machine's CPU load from other processes during the run
+(``/proc/stat`` minus this process) is printed with it.
 
 Also prints the bus load of the paper robot's hardware file, both ways.
 """
@@ -23,6 +27,7 @@ Also prints the bus load of the paper robot's hardware file, both ways.
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import os
 import subprocess
@@ -32,6 +37,7 @@ import textwrap
 import time
 from pathlib import Path
 
+import can
 import numpy as np
 from cpu_load import ForeignLoad  # this folder's (the script's own directory)
 
@@ -82,8 +88,11 @@ def in_process(cycles: int) -> dict:
 
 def inline(cycles: int) -> dict:
     """The HAL's own time per cycle: the emulators are served inside the HAL's sends, in the
-    same thread, and the time spent in them is subtracted (no thread hand-over, no GIL)."""
-    import can
+    same thread, and the time spent in them is subtracted (no thread hand-over, no GIL).
+
+    Each HAL cycle is followed by a cycle of the floor (:func:`inline_floor_cycle`) on the same
+    buses and emulators, so both see the same machine, the same caches and the same devices."""
+    from can.interfaces.virtual import VirtualBus
 
     from common.can.hal import CanSlaveHal
     from common.can.hardware import load_hardware
@@ -94,7 +103,7 @@ def inline(cycles: int) -> dict:
     from sim.plant import SlavePlant
 
     hw = load_hardware(ROOT / "sim" / "hardware" / "paper_2dof.toml")
-    device = {n: can.Bus(interface="virtual", channel=f"inline-{n}") for n in hw.buses}
+    device = {n: VirtualBus(channel=f"inline-{n}") for n in hw.buses}
     model = load("paper_2dof")
     plant = SlavePlant(model.clone(), SlaveConfig(), WallConfig(present=False), 1e-3,
                        np.random.default_rng(0))
@@ -110,89 +119,126 @@ def inline(cycles: int) -> dict:
                 msg = bus.recv(0.0)
         spent[0] += time.perf_counter_ns() - t0
 
-    class Inline(can.BusABC):
-        """The HAL's side of a virtual channel; each frame it sends is served at once."""
-
-        def __init__(self, channel: str):
-            self.inner = can.Bus(interface="virtual", channel=channel)
-            super().__init__(channel=channel)
-
-        record_sent = None
+    class Inline(VirtualBus):
+        """The HAL's side of a virtual channel: python-can's own ``virtual`` bus (so a receive
+        is one python-can call, as on any bus), whose every send is served at once."""
 
         def send(self, msg, timeout=None):
-            if self.record_sent is not None:
-                self.record_sent(msg)
-            self.inner.send(msg, timeout)
+            super().send(msg, timeout)
             serve()
 
-        def _recv_internal(self, timeout):
-            return self.inner.recv(timeout), False
-
-        def shutdown(self):
-            self.inner.shutdown()
-            super().shutdown()
-
-    mine = {n: Inline(f"inline-{n}") for n in hw.buses}
+    mine = {n: Inline(channel=f"inline-{n}") for n in hw.buses}
     # no drive watchdog: a stall of this shared machine must not fault the drives mid-run
     # (the watchdog has its own tests and bench/can_sigkill.py); the heartbeat is still sent
     hal = CanSlaveHal(NodeConfig(), hw, buses=mine, reply_timeout_s=0.01, drive_watchdog=False,
                       miss_limit=10**9)  # misses are counted and reported, not a fault here
     hal.configure()
     hal.activate()
-    own = np.empty(cycles)
-    for k in range(cycles):
+    tau = np.array([0.2, -0.1])
+
+    def hal_cycle(k: int) -> int:
         spent[0] = 0
         t0 = time.perf_counter_ns()
         hal.read(k)
-        hal.write(k, np.array([0.2, -0.1]))
-        own[k] = time.perf_counter_ns() - t0 - spent[0]
-    # one steady cycle's frames, for the floor: what the HAL sent and what it received
-    sent: list[tuple[str, can.Message]] = []
-    received: list[tuple[str, can.Message]] = []
-    for name, bus in mine.items():
-        bus.record_sent = lambda msg, name=name: sent.append((name, msg))
-        original = bus.inner.recv
+        hal.write(k, tau)
+        return time.perf_counter_ns() - t0 - spent[0]
 
-        def recv(timeout=None, original=original, name=name):
-            msg = original(timeout)
-            if msg is not None:
-                received.append((name, msg))
-            return msg
-
-        bus.inner.recv = recv
-    hal.read(cycles)
-    hal.write(cycles, np.array([0.2, -0.1]))
+    for k in range(100):  # the drives enabled and sampled, the caches warm
+        hal_cycle(k)
+    # one steady cycle's frames, for the floors: what the HAL sent in read and in write and
+    # what it received (a cycle without the heartbeat, which the HAL sends once per 10 ms),
+    # copied as they passed
+    heartbeat_id = 0x700 + hw.heartbeat.node_id
+    sent, received = recorded_cycle(hal, mine, tau)
+    while any(m.arbitration_id == heartbeat_id for _, m in sent["read"]):
+        sent, received = recorded_cycle(hal, mine, tau)
+    own = np.empty(cycles)
+    floor_ns = np.empty(cycles)
+    floor_received = np.empty(cycles)
+    for k in range(cycles):
+        own[k] = hal_cycle(k)
+        floor_ns[k], floor_received[k] = inline_floor_cycle(sent, mine, spent)
     missed = hal.missed_replies
-    for bus in mine.values():
-        bus.record_sent = None
-        del bus.inner.recv
     hal.cleanup()
     host.stop()
     for bus in [*device.values(), *mine.values()]:
         bus.shutdown()
-    us = own / 1e3
-    floor_us = floor(cycles, list(hw.buses), sent, received) / 1e3
+    us, floor_us = own / 1e3, floor_ns / 1e3
+    replayed_us = floor_replayed(cycles, list(hw.buses), sent, received) / 1e3
     return {"cycles": cycles, "hal_own_p50_us": float(np.median(us)),
             "hal_own_p99_us": float(np.percentile(us, 99)), "missed_replies": missed,
-            "frames_sent": len(sent), "frames_received": len(received),
+            "hal_own_p10_us": float(np.percentile(us, 10)),
+            "floor_p10_us": float(np.percentile(floor_us, 10)),
+            "frames_sent": len(sent["read"]) + len(sent["write"]),
+            "frames_received": len(received),
+            "floor_frames_received_p50": float(np.median(floor_received)),
             "floor_p50_us": float(np.median(floor_us)),
             "floor_p99_us": float(np.percentile(floor_us, 99)),
-            "own_over_floor_p50": float(np.median(us) / np.median(floor_us))}
+            "own_over_floor_p50": float(np.median(us) / np.median(floor_us)),
+            "floor_replayed_p50_us": float(np.median(replayed_us)),
+            "floor_replayed_p99_us": float(np.percentile(replayed_us, 99)),
+            "own_over_floor_replayed_p50": float(np.median(us) / np.median(replayed_us))}
 
 
-def floor(cycles: int, buses: list[str], sent, received) -> np.ndarray:
-    """Per cycle, the time python-can ``virtual`` alone takes for the HAL's frames of one
-    cycle: its sends, and the receives of the replies (each bus drained to an empty recv, as
-    the HAL does); the replies are put on the bus outside the timed span."""
-    import can
+def recorded_cycle(hal, buses: dict, tau) -> tuple[dict, list]:
+    """One HAL cycle with copies of its frames as they passed: ``({"read": [(bus name,
+    frame)], "write": [...]}, [(bus name, frame received)])``."""
+    sent: dict[str, list[tuple[str, can.Message]]] = {"read": [], "write": []}
+    received: list[tuple[str, can.Message]] = []
+    for name, bus in buses.items():  # instance attributes over the class's methods
+        bus.recv = (lambda timeout=None, bus=bus, name=name:
+                    record(received, name, type(bus).recv(bus, timeout)))
+    for phase, call in (("read", lambda: hal.read(0)), ("write", lambda: hal.write(0, tau))):
+        for name, bus in buses.items():
+            bus.send = (lambda msg, timeout=None, bus=bus, name=name, phase=phase:
+                        (record(sent[phase], name, msg), type(bus).send(bus, msg, timeout)))
+        call()
+        for bus in buses.values():
+            del bus.send
+    for bus in buses.values():
+        del bus.recv
+    return sent, received
 
+
+def record(frames: list, name: str, msg):
+    """Keep a copy of ``msg`` (if any) as passed on bus ``name``; returns ``msg``."""
+    if msg is not None:
+        frames.append((name, copy.deepcopy(msg)))
+    return msg
+
+
+def inline_floor_cycle(sent: dict, buses: dict, spent: list) -> tuple[int, int]:
+    """One cycle of the floor, between two HAL cycles: the frames the HAL sent in one steady
+    cycle sent again by python-can ``virtual`` alone, on the HAL's buses, to the same
+    emulators served the same way (their time subtracted): the read's frames, then every bus
+    drained to an empty receive (as the HAL's wait for the replies ends), then the write's
+    frames. Returns the time (ns) without the emulators', and the frames received."""
+    received = 0
+    spent[0] = 0
+    t0 = time.perf_counter_ns()
+    for name, msg in sent["read"]:
+        buses[name].send(msg, timeout=0.0)
+    for bus in buses.values():
+        while bus.recv(0.0) is not None:
+            received += 1
+    for name, msg in sent["write"]:
+        buses[name].send(msg, timeout=0.0)
+    return time.perf_counter_ns() - t0 - spent[0], received
+
+
+def floor_replayed(cycles: int, buses: list[str], sent: dict, received: list) -> np.ndarray:
+    """The floor as first measured (kept for comparison): per cycle, python-can ``virtual``
+    alone for the HAL's frames of one cycle: its sends, and the receives of the replies (each
+    bus drained to an empty recv, as the HAL does); the recorded replies are put on the bus
+    outside the timed span, and no emulator runs between the calls."""
     hal_side = {n: can.Bus(interface="virtual", channel=f"floor-{n}") for n in buses}
     device_side = {n: can.Bus(interface="virtual", channel=f"floor-{n}") for n in buses}
+    frames = sent["read"] + sent["write"]
     out = np.empty(cycles)
     try:
         for k in range(cycles):
             t0 = time.perf_counter_ns()
-            for name, msg in sent:
+            for name, msg in frames:
                 hal_side[name].send(msg, timeout=0.0)
             t_sent = time.perf_counter_ns()
             for bus in device_side.values():  # untimed: the devices' part
@@ -297,10 +343,16 @@ def main() -> int:
           f"p50 {r['hal_own_p50_us']:.0f} us, p99 {r['hal_own_p99_us']:.0f} us over "
           f"{r['cycles']} cycles, {r['missed_replies']} missed replies")
     print(f"floor, python-can virtual alone for the same {r['frames_sent']} sent and "
-          f"{r['frames_received']} received frames per cycle: p50 {r['floor_p50_us']:.0f} us, "
-          f"p99 {r['floor_p99_us']:.0f} us; HAL own / floor (p50) "
+          f"{r['frames_received']} received frames per cycle, to the same emulators served "
+          f"the same way, interleaved cycle by cycle with the HAL's: p50 "
+          f"{r['floor_p50_us']:.0f} us, p99 {r['floor_p99_us']:.0f} us "
+          f"({r['floor_frames_received_p50']:.0f} frames received); HAL own / floor (p50) "
           f"{r['own_over_floor_p50']:.2f}; foreign load {r['foreign_load_cores']:.2f} cores "
           f"of {os.cpu_count()}")
+    print(f"floor with the replies replayed (no emulator between the calls, after the HAL's "
+          f"run): p50 {r['floor_replayed_p50_us']:.0f} us, p99 "
+          f"{r['floor_replayed_p99_us']:.0f} us; HAL own / this floor (p50) "
+          f"{r['own_over_floor_replayed_p50']:.2f}")
     if args.cross_process:
         c = result["cross_process"] = cross_process(args.seconds)
         print(f"cross-process (udp_multicast in a private namespace), {args.seconds:g} s at "

@@ -525,9 +525,9 @@ class CanSlaveHal(_HardwareFile, Hal):
     def _read(self, t_ns: int) -> HalReading:
         self._sync_and_collect(self.reply_timeout_s)
         q, v = self._last_q, self._last_v
-        for i, drive in enumerate(self.drives):
+        for i, (drive, config) in enumerate(zip(self.drives, self.drive_configs, strict=False)):
             fresh, position, velocity = drive.joint_sample()
-            name = self.drive_configs[i].joint
+            name = config.joint
             if fresh:
                 q[i], v[i] = position, velocity
                 self._misses[name] = 0

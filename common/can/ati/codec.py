@@ -198,8 +198,8 @@ def status_errors(status: int) -> list[str]:
 
 def is_saturated(gauges: Sequence[int], status: int = 0) -> bool:
     """A gauge is at a rail of its 16-bit range, or the (ASSUMED) saturation bit is set."""
-    return bool(status & STATUS_GAUGE_SATURATION) or any(
-        g <= GAUGE_MIN or g >= GAUGE_MAX for g in gauges)
+    return bool(status & STATUS_GAUGE_SATURATION) or (
+        min(gauges) <= GAUGE_MIN or max(gauges) >= GAUGE_MAX)
 
 
 def gauges_to_wrench(gauges: Sequence[float], matrix: np.ndarray, cpf: float, cpt: float,
@@ -221,9 +221,9 @@ def wrench_from_gauges(gauges: Sequence[float], rows: Sequence[Sequence[float]],
     """:func:`gauges_to_wrench` on plain floats, as the driver runs it for every sample (numpy's
     calls cost more than the 36 products on six values): ``rows`` are the matrix's rows,
     ``scale`` the F/T counts per unit of each axis (``cpf`` three times, then ``cpt``)."""
-    if bias is None:
-        g0, g1, g2, g3, g4, g5 = gauges
-    else:
-        g0, g1, g2, g3, g4, g5 = (g - b for g, b in zip(gauges, bias, strict=True))
+    g0, g1, g2, g3, g4, g5 = gauges
+    if bias is not None:
+        b0, b1, b2, b3, b4, b5 = bias
+        g0, g1, g2, g3, g4, g5 = g0 - b0, g1 - b1, g2 - b2, g3 - b3, g4 - b4, g5 - b5
     return [(m0 * g0 + m1 * g1 + m2 * g2 + m3 * g3 + m4 * g4 + m5 * g5) / per_unit
             for (m0, m1, m2, m3, m4, m5), per_unit in zip(rows, scale, strict=True)]

@@ -4,6 +4,7 @@
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import threading
@@ -82,6 +83,21 @@ __all__ = [
 _SYNC = sync_frame()
 
 
+@functools.cache
+def _operational_heartbeat(node_id: int) -> can.Message:
+    """The HAL's heartbeat "operational" from ``node_id``: one frame per node id, like SYNC."""
+    return heartbeat_frame(node_id, NmtState.OPERATIONAL)
+
+# the controlwords the cyclic frame carries (controlword_for, looked up once: an Enum's hash is
+# Python code, and the frame is built every cycle)
+_CW_DISABLE_VOLTAGE = controlword_for(PowerCommand.DISABLE_VOLTAGE)
+_CW_FAULT_RESET = controlword_for(PowerCommand.FAULT_RESET)
+_CW_QUICK_STOP = controlword_for(PowerCommand.QUICK_STOP)
+_CW_ENABLE_OPERATION = controlword_for(PowerCommand.ENABLE_OPERATION)
+_CW_SWITCH_ON = controlword_for(PowerCommand.SWITCH_ON)
+_CW_SHUTDOWN = controlword_for(PowerCommand.SHUTDOWN)
+
+
 @dataclass(frozen=True)
 class EmcyRecord:
     """One EMCY message as received."""
@@ -138,6 +154,16 @@ class _Reset(Enum):
     EDGE = "edge"  # hold bit 7 high until a later TPDO1 shows the drive out of FAULT
 
 
+# The members the per-cycle code compares against, as module names: on Python 3.11 reading an
+# Enum member as a class attribute (``PowerState.SWITCHED_ON``) costs about 0.1 us, and the
+# cyclic frame and each TPDO1 make a dozen such comparisons.
+_ENABLED, _DISABLED, _QUICK_STOP = _Goal.ENABLED, _Goal.DISABLED, _Goal.QUICK_STOP
+_DROP, _EDGE = _Reset.DROP, _Reset.EDGE
+_OPERATION_ENABLED, _SWITCHED_ON = PowerState.OPERATION_ENABLED, PowerState.SWITCHED_ON
+_READY_TO_SWITCH_ON = PowerState.READY_TO_SWITCH_ON
+_SWITCH_ON_DISABLED, _UNKNOWN = PowerState.SWITCH_ON_DISABLED, PowerState.UNKNOWN
+
+
 class Cia402Drive(CyclicDrive):
     """Driver of one CiA 402 drive in cyclic synchronous torque mode (module docstring), behind
     the CAN HAL's drive contract (``common.can.device.CyclicDrive``).
@@ -182,7 +208,7 @@ class Cia402Drive(CyclicDrive):
     def bus_cycle_frames(cls, hw, heartbeat: bool) -> list[can.Message]:
         """The HAL's heartbeat (when due), then the SYNC the drives act on."""
         if heartbeat:
-            return [heartbeat_frame(hw.heartbeat.node_id, NmtState.OPERATIONAL), _SYNC]
+            return [_operational_heartbeat(hw.heartbeat.node_id), _SYNC]
         return [_SYNC]
 
     @classmethod
@@ -255,7 +281,7 @@ class Cia402Drive(CyclicDrive):
         self._enabled_reached = False
         self._reset = _Reset.IDLE
         self._reset_done_at_tpdo1: int | None = None
-        self._last_controlword = controlword_for(PowerCommand.DISABLE_VOLTAGE)
+        self._last_controlword = _CW_DISABLE_VOLTAGE
         self._applied_torque_joint_Nm = 0.0
 
     # -- configuration ----------------------------------------------------------------------
@@ -540,8 +566,8 @@ class Cia402Drive(CyclicDrive):
     @property
     def is_enabled(self) -> bool:
         """Enabling was asked for and the drive reports OPERATION_ENABLED, with no fault."""
-        return (self._goal is _Goal.ENABLED and self._enabled_reached
-                and self._state is PowerState.OPERATION_ENABLED and self.fault is None)
+        return (self._goal is _ENABLED and self._enabled_reached
+                and self._state is _OPERATION_ENABLED and self.fault is None)
 
     @property
     def fault_reset_pending(self) -> bool:
@@ -572,30 +598,28 @@ class Cia402Drive(CyclicDrive):
         self._enabled_reached = False
 
     def _controlword(self) -> int:
-        if self._reset is _Reset.DROP:
-            self._reset = _Reset.EDGE
+        if self._reset is _DROP:
+            self._reset = _EDGE
             self._reset_done_at_tpdo1 = None
-            return controlword_for(PowerCommand.DISABLE_VOLTAGE)
-        if self._reset is _Reset.EDGE:
+            return _CW_DISABLE_VOLTAGE
+        if self._reset is _EDGE:
             if self._reset_done_at_tpdo1 is None:
                 # The TPDO1 of the SYNC that carries the edge may still show the state before
                 # it; the one after shows the result.
                 self._reset_done_at_tpdo1 = self.counters.tpdo1 + 2
-            return controlword_for(PowerCommand.FAULT_RESET)
-        if self.fault is not None or self._goal is _Goal.DISABLED:
-            return controlword_for(PowerCommand.DISABLE_VOLTAGE)
-        if self._goal is _Goal.QUICK_STOP:
-            return controlword_for(PowerCommand.QUICK_STOP)
+            return _CW_FAULT_RESET
+        if self.fault is not None or self._goal is _DISABLED:
+            return _CW_DISABLE_VOLTAGE
+        if self._goal is _QUICK_STOP:
+            return _CW_QUICK_STOP
         state = self._state
-        if state is PowerState.SWITCHED_ON:
-            return controlword_for(PowerCommand.ENABLE_OPERATION)
-        if state is PowerState.OPERATION_ENABLED:
-            return controlword_for(PowerCommand.ENABLE_OPERATION)
-        if state is PowerState.READY_TO_SWITCH_ON:
-            return controlword_for(PowerCommand.SWITCH_ON)
-        if state in (PowerState.SWITCH_ON_DISABLED, PowerState.UNKNOWN):
-            return controlword_for(PowerCommand.SHUTDOWN)
-        return controlword_for(PowerCommand.DISABLE_VOLTAGE)  # not ready, quick stop active
+        if state is _OPERATION_ENABLED or state is _SWITCHED_ON:
+            return _CW_ENABLE_OPERATION
+        if state is _READY_TO_SWITCH_ON:
+            return _CW_SWITCH_ON
+        if state is _SWITCH_ON_DISABLED or state is _UNKNOWN:
+            return _CW_SHUTDOWN
+        return _CW_DISABLE_VOLTAGE  # not ready, quick stop active
 
     def _require_configured(self, what: str) -> None:
         if not self._configured:
@@ -739,14 +763,6 @@ class Cia402Drive(CyclicDrive):
         Returns:
             True when the frame belonged to this node (even if it was garbage).
         """
-        try:
-            return self._on_frame(msg)
-        except Exception:  # a bug here must not stop the loop; it is logged and counted
-            logger.exception("%s: error handling frame %s", self.config.name, msg)
-            self.counters.garbage += 1
-            return True
-
-    def _on_frame(self, msg: can.Message) -> bool:
         if msg.is_error_frame or msg.is_extended_id:
             return False
         handler = self._frame_handlers.get(msg.arbitration_id)
@@ -754,8 +770,12 @@ class Cia402Drive(CyclicDrive):
             return False
         if msg.is_remote_frame:
             self.counters.garbage += 1
-        else:
+            return True
+        try:
             handler(msg, bytes(msg.data))
+        except Exception:  # a bug here must not stop the loop; it is logged and counted
+            logger.exception("%s: error handling frame %s", self.config.name, msg)
+            self.counters.garbage += 1
         return True
 
     def _on_sdo_response(self, msg: can.Message, data: bytes) -> None:
@@ -782,7 +802,7 @@ class Cia402Drive(CyclicDrive):
         previous, self._state = self._state, state
         if state is not previous:
             logger.info("%s: %s -> %s", self.config.name, previous.name, state.name)
-        if self._reset is _Reset.EDGE:
+        if self._reset is _EDGE:
             done_at = self._reset_done_at_tpdo1
             if done_at is not None and self.counters.tpdo1 >= done_at and (
                     state not in _FAULT_STATES):
@@ -790,14 +810,14 @@ class Cia402Drive(CyclicDrive):
                 self._reset = _Reset.IDLE
                 self._latched_fault = None
             return
-        if self._goal is _Goal.ENABLED:
-            if state is PowerState.OPERATION_ENABLED:
+        if self._goal is _ENABLED:
+            if state is _OPERATION_ENABLED:
                 self._enabled_reached = True
             elif self._enabled_reached:
                 self._latch_fault(f"{self.config.name}: drive left OPERATION_ENABLED on its own "
                                   f"(now {state.name}, statusword 0x{self._statusword:04X})")
         if state in _FAULT_STATES:
-            self._goal = _Goal.DISABLED
+            self._goal = _DISABLED
             self._enabled_reached = False
 
     def _on_tpdo2(self, msg: can.Message, data: bytes) -> None:

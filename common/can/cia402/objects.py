@@ -154,14 +154,14 @@ class PdoLayout:
         return self._struct.pack(*values)
 
     def unpack(self, data: bytes) -> tuple[int, ...]:
-        """The object values of a payload.
+        """The object values of a payload (bytes-like).
 
         Raises:
             ValueError: not :attr:`length` bytes.
         """
         if len(data) != self._struct.size:
             raise ValueError(f"{self.name} is {self._struct.size} bytes, got {len(data)}")
-        return self._struct.unpack(bytes(data))
+        return self._struct.unpack(data)
 
 
 RPDO1 = PdoLayout("RPDO1", True, 1, RPDO1_BASE, (0x6040, 0x6071),
