@@ -332,13 +332,19 @@ class DamiaoDrive(CyclicDrive):
     def sample_ready(self) -> bool:
         return self._fresh
 
-    def reading(self) -> DamiaoReading:
+    def joint_sample(self) -> tuple[bool, float, float]:
+        """``(fresh, position_rad, velocity_rad_s)`` of :meth:`reading` (the HAL's cycle)."""
         c = self.config
         position = (math.nan if self._raw_position is None else
                     c.zero_offset + c.direction * (self._raw_position + self._turns)
                     / c.gear_ratio)
+        return self._fresh, position, c.direction * self._velocity / c.gear_ratio
+
+    def reading(self) -> DamiaoReading:
+        c = self.config
+        _, position, velocity = self.joint_sample()
         return DamiaoReading(position_rad=position,
-                             velocity_rad_s=c.direction * self._velocity / c.gear_ratio,
+                             velocity_rad_s=velocity,
                              torque_Nm=c.direction * c.gear_ratio * self._torque,
                              mos_temperature_C=self._mos_C, rotor_temperature_C=self._rotor_C,
                              state=self._state, fresh=self._fresh)

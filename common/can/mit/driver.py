@@ -178,6 +178,7 @@ class MitDrive(CyclicDrive):
         self.limits = MODEL_LIMITS[config.model]
         self.bus = bus
         self.counters = MitCounters()
+        self._who = f"MIT motor can_id=0x{config.can_id:02X} (joint {config.joint!r})"  # fault
         self._state = _MotorState()
         self._commanded_torque = 0.0
         self._applied_torque = 0.0
@@ -296,20 +297,26 @@ class MitDrive(CyclicDrive):
         """A reply arrived since the last command (``reading().fresh``, cheaply)."""
         return self._state.fresh
 
-    def reading(self) -> DriveReading:
-        """The newest state at the joint (see :class:`DriveReading`)."""
+    def joint_sample(self) -> tuple[bool, float, float]:
+        """``(fresh, position_rad, velocity_rad_s)`` of :meth:`reading` (the HAL's cycle)."""
         s, c = self._state, self.config
         if s.raw_position is None:
             position = math.nan
         else:
             position = c.zero_offset + c.direction * (s.raw_position + s.turns_offset) \
                 / c.gear_ratio
+        return s.fresh, position, c.direction * s.velocity / c.gear_ratio
+
+    def reading(self) -> DriveReading:
+        """The newest state at the joint (see :class:`DriveReading`)."""
+        s, c = self._state, self.config
+        fresh, position, velocity = self.joint_sample()
         return DriveReading(
             position_rad=position,
-            velocity_rad_s=c.direction * s.velocity / c.gear_ratio,
+            velocity_rad_s=velocity,
             torque_Nm=c.direction * c.gear_ratio * s.torque,
             temperature_C=s.temperature,
-            fresh=s.fresh,
+            fresh=fresh,
         )
 
     @property
@@ -321,7 +328,7 @@ class MitDrive(CyclicDrive):
     def fault(self) -> str | None:
         """Why this drive must not be driven, or None: error code, over-temperature, over-speed."""
         s, c = self._state, self.config
-        who = f"MIT motor can_id=0x{c.can_id:02X} (joint {c.joint!r})"
+        who = self._who
         if s.error_code:
             text = ERROR_CODES.get(s.error_code, "unknown error")
             return f"{who}: error code {s.error_code}: {text}"
