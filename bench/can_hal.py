@@ -14,8 +14,8 @@ cycles whose exchange (SYNC, all replies, commands) completed within the 1 ms pe
 
 The inline run also measures the floor: the frames of one of the HAL's steady cycles (copied
 as they passed) sent again through python-can ``virtual`` alone, with no HAL code, on the same
-buses to the same emulators served the same way (their time subtracted), each HAL cycle
-followed by a floor cycle; the ratio HAL own / floor is what issue 12's target (<= 2) reads.
+buses to the same emulators served the same way (their time subtracted), in blocks of 50
+cycles alternating with the HAL's; the ratio HAL own / floor is what issue 12's target (<= 2) reads.
 The floor first measured, with the recorded replies replayed and no emulator running between
 the calls (so python-can's calls run with the caches the HAL's run does not have), is printed
 after it for comparison. The machine's CPU load from other processes during the run
@@ -42,6 +42,10 @@ import numpy as np
 from cpu_load import ForeignLoad  # this folder's (the script's own directory)
 
 ROOT = Path(__file__).resolve().parents[1]
+# HAL and floor cycles alternate by blocks of this many: both see the same spell of the
+# machine's load, and the floor's python-can calls run after its own (the HAL's code is out
+# of the caches, as it is out of a floor)
+BLOCK = 50
 
 
 def in_process(cycles: int) -> dict:
@@ -90,8 +94,8 @@ def inline(cycles: int) -> dict:
     """The HAL's own time per cycle: the emulators are served inside the HAL's sends, in the
     same thread, and the time spent in them is subtracted (no thread hand-over, no GIL).
 
-    Each HAL cycle is followed by a cycle of the floor (:func:`inline_floor_cycle`) on the same
-    buses and emulators, so both see the same machine, the same caches and the same devices."""
+    Blocks of HAL cycles alternate with blocks of the floor's (:func:`inline_floor_cycle`) on
+    the same buses and emulators, so both see the same machine and the same devices."""
     from can.interfaces.virtual import VirtualBus
 
     from common.can.hal import CanSlaveHal
@@ -155,9 +159,11 @@ def inline(cycles: int) -> dict:
     own = np.empty(cycles)
     floor_ns = np.empty(cycles)
     floor_received = np.empty(cycles)
-    for k in range(cycles):
-        own[k] = hal_cycle(k)
-        floor_ns[k], floor_received[k] = inline_floor_cycle(sent, mine, spent)
+    for first in range(0, cycles, BLOCK):  # blocks of HAL cycles and of floor cycles, in turn
+        for k in range(first, min(cycles, first + BLOCK)):
+            own[k] = hal_cycle(k)
+        for k in range(first, min(cycles, first + BLOCK)):
+            floor_ns[k], floor_received[k] = inline_floor_cycle(sent, mine, spent)
     missed = hal.missed_replies
     hal.cleanup()
     host.stop()
@@ -208,7 +214,7 @@ def record(frames: list, name: str, msg):
 
 
 def inline_floor_cycle(sent: dict, buses: dict, spent: list) -> tuple[int, int]:
-    """One cycle of the floor, between two HAL cycles: the frames the HAL sent in one steady
+    """One cycle of the floor: the frames the HAL sent in one steady
     cycle sent again by python-can ``virtual`` alone, on the HAL's buses, to the same
     emulators served the same way (their time subtracted): the read's frames, then every bus
     drained to an empty receive (as the HAL's wait for the replies ends), then the write's
@@ -344,7 +350,7 @@ def main() -> int:
           f"{r['cycles']} cycles, {r['missed_replies']} missed replies")
     print(f"floor, python-can virtual alone for the same {r['frames_sent']} sent and "
           f"{r['frames_received']} received frames per cycle, to the same emulators served "
-          f"the same way, interleaved cycle by cycle with the HAL's: p50 "
+          f"the same way, in blocks of {BLOCK} cycles alternating with the HAL's: p50 "
           f"{r['floor_p50_us']:.0f} us, p99 {r['floor_p99_us']:.0f} us "
           f"({r['floor_frames_received_p50']:.0f} frames received); HAL own / floor (p50) "
           f"{r['own_over_floor_p50']:.2f}; foreign load {r['foreign_load_cores']:.2f} cores "
