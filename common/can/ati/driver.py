@@ -226,7 +226,7 @@ class AtiFtSensor(CyclicSensor):
         opcode = self._ids.get(msg.arbitration_id)
         if opcode is None:
             return False
-        data = bytes(msg.data[:msg.dlc])
+        data = msg.data[:msg.dlc]  # a copy (bytearray)
         if self.calibration_matrix is None:
             self.counters.bad_frames += 1  # nothing is expected before configure()
         elif opcode == OP_READ_GAUGES and len(data) == _GAUGE_A.size:
