@@ -331,9 +331,11 @@ def main() -> int:
     parser.add_argument("--seconds", type=float, default=60.0)
     parser.add_argument("--json", help="also write the results to this file")
     args = parser.parse_args()
+    import common
     from common.can.busload import bus_loads, format_loads
     from common.can.hardware import load_hardware
 
+    print(f"the package measured: {Path(common.__file__).parent}")
     paper = load_hardware(ROOT / "sim" / "hardware" / "paper_2dof.toml")
     print(format_loads(bus_loads(paper)))
     result: dict = {"in_process": in_process(args.cycles)}
