@@ -22,14 +22,22 @@ after it for comparison. The machine's CPU load from other processes during the 
 (``/proc/stat`` minus this process) is printed with it.
 
 Also prints the bus load of the paper robot's hardware file, both ways.
+
+Profile (py-spy: ``pip install -e ".[bench]"``), then where the HAL's and the floor's samples
+went, emulators left out::
+
+    py-spy record -r 997 -f raw -o can_hal.raw -- python bench/can_hal.py --cycles 20000
+    python bench/can_hal.py --profile-summary can_hal.raw
 """
 
 from __future__ import annotations
 
 import argparse
+import collections
 import copy
 import json
 import os
+import re
 import subprocess
 import sys
 import tempfile
@@ -323,6 +331,50 @@ def cross_process(seconds: float) -> dict:
         return json.loads(line[len("RESULT "):])
 
 
+def profile_summary(path: Path, top: int) -> None:
+    """Print where the samples of a py-spy raw profile (``-f raw``) of this script's inline run
+    went: for the HAL's cycles and the floor's, the share in the HAL's code (``common/``), in
+    python-can (and the standard library under it) and in this script's bus wrapper; then the
+    HAL's functions by own samples (the leaf's last frame in ``common/``). The emulators' time
+    (under ``serve``) is left out of both, as the figures leave it out."""
+    spans = {"HAL cycle": "inline.<locals>.hal_cycle ", "floor cycle": "inline_floor_cycle "}
+    share = {name: collections.Counter() for name in spans}
+    own: collections.Counter = collections.Counter()
+    for line in path.read_text().splitlines():
+        stack, _, count = line.rpartition(" ")
+        frames, n = stack.split(";"), int(count)
+        for name, head in spans.items():
+            starts = [i for i, f in enumerate(frames) if f.startswith(head)]
+            if not starts:
+                continue
+            inner = frames[starts[0] + 1:]
+            if any(f.startswith("inline.<locals>.serve ") for f in inner):
+                break  # the emulators' time
+            leaf = next((i for i, f in enumerate(inner) if "(common/" not in f
+                         and not f.startswith("__create_fn__")), len(inner))
+            if not inner:
+                where = "this script's timing"
+            elif leaf == len(inner):
+                where = "HAL code (common/)"
+                if name == "HAL cycle":
+                    own[re.sub(r":\d+\)$", ")", inner[-1])] += n
+            elif "can_hal.py" in inner[leaf] and not any("(can/" in f for f in inner[leaf:]):
+                where = "this script's bus wrapper"
+            else:
+                where = "python-can (and the library under it)"
+            share[name][where] += n
+            break
+    for name, counter in share.items():
+        total = sum(counter.values())
+        print(f"{name}: {total} samples")
+        for where, n in counter.most_common():
+            print(f"  {100 * n / max(total, 1):5.1f} %  {where}")
+    hal_total = sum(share["HAL cycle"].values())
+    print(f"the HAL's functions, own samples (% of the HAL cycle's), top {top}:")
+    for function, n in own.most_common(top):
+        print(f"  {100 * n / max(hal_total, 1):5.1f} %  {function}")
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -330,7 +382,14 @@ def main() -> int:
     parser.add_argument("--cross-process", action="store_true")
     parser.add_argument("--seconds", type=float, default=60.0)
     parser.add_argument("--json", help="also write the results to this file")
+    parser.add_argument("--profile-summary", metavar="FILE", type=Path,
+                        help="only summarize a py-spy raw profile of this script (module "
+                             "docstring) and exit")
+    parser.add_argument("--top", type=int, default=25, help="functions --profile-summary lists")
     args = parser.parse_args()
+    if args.profile_summary:
+        profile_summary(args.profile_summary, args.top)
+        return 0
     import common
     from common.can.busload import bus_loads, format_loads
     from common.can.hardware import load_hardware
