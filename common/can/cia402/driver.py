@@ -763,20 +763,21 @@ class Cia402Drive(CyclicDrive):
         Returns:
             True when the frame belonged to this node (even if it was garbage).
         """
-        if msg.is_error_frame or msg.is_extended_id:
-            return False
-        handler = self._frame_handlers.get(msg.arbitration_id)
-        if handler is None:
-            return False
-        if msg.is_remote_frame:
-            self.counters.garbage += 1
-            return True
         try:
-            handler(msg, bytes(msg.data))
+            if msg.is_error_frame or msg.is_extended_id:
+                return False
+            handler = self._frame_handlers.get(msg.arbitration_id)
+            if handler is None:
+                return False
+            if msg.is_remote_frame:
+                self.counters.garbage += 1
+            else:
+                handler(msg, bytes(msg.data))
+            return True
         except Exception:  # a bug here must not stop the loop; it is logged and counted
             logger.exception("%s: error handling frame %s", self.config.name, msg)
             self.counters.garbage += 1
-        return True
+            return True
 
     def _on_sdo_response(self, msg: can.Message, data: bytes) -> None:
         if len(data) != SDO_LENGTH:
