@@ -256,7 +256,8 @@ class AtiFtSensor(CyclicSensor):
                          fresh=self._fresh, saturated=self._saturated)
 
     def wrench_sample(self) -> tuple[bool, list[float]]:
-        """``(fresh, wrench_sensor)`` of :meth:`reading`, as plain floats (the HAL's cycle)."""
+        """``(fresh, wrench_sensor)`` of :meth:`reading`, as plain floats (the HAL's cycle): the
+        driver's own list, replaced at each sample, to be read and not changed."""
         return self._fresh, self._wrench
 
     @property
