@@ -4,6 +4,7 @@
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import threading
@@ -77,6 +78,25 @@ __all__ = [
 
 # -- driver ------------------------------------------------------------------------------------
 
+# SYNC carries no data: one frame, sent every cycle on every CiA 402 bus (python-can's
+# interfaces copy or serialize a frame in send and keep no reference to it)
+_SYNC = sync_frame()
+
+
+@functools.cache
+def _operational_heartbeat(node_id: int) -> can.Message:
+    """The HAL's heartbeat "operational" from ``node_id``: one frame per node id, like SYNC."""
+    return heartbeat_frame(node_id, NmtState.OPERATIONAL)
+
+# the controlwords the cyclic frame carries (controlword_for, looked up once: an Enum's hash is
+# Python code, and the frame is built every cycle)
+_CW_DISABLE_VOLTAGE = controlword_for(PowerCommand.DISABLE_VOLTAGE)
+_CW_FAULT_RESET = controlword_for(PowerCommand.FAULT_RESET)
+_CW_QUICK_STOP = controlword_for(PowerCommand.QUICK_STOP)
+_CW_ENABLE_OPERATION = controlword_for(PowerCommand.ENABLE_OPERATION)
+_CW_SWITCH_ON = controlword_for(PowerCommand.SWITCH_ON)
+_CW_SHUTDOWN = controlword_for(PowerCommand.SHUTDOWN)
+
 
 @dataclass(frozen=True)
 class EmcyRecord:
@@ -134,6 +154,16 @@ class _Reset(Enum):
     EDGE = "edge"  # hold bit 7 high until a later TPDO1 shows the drive out of FAULT
 
 
+# The members the per-cycle code compares against, as module names: on Python 3.11 reading an
+# Enum member as a class attribute (``PowerState.SWITCHED_ON``) costs about 0.1 us, and the
+# cyclic frame and each TPDO1 make a dozen such comparisons.
+_ENABLED, _DISABLED, _QUICK_STOP = _Goal.ENABLED, _Goal.DISABLED, _Goal.QUICK_STOP
+_DROP, _EDGE = _Reset.DROP, _Reset.EDGE
+_OPERATION_ENABLED, _SWITCHED_ON = PowerState.OPERATION_ENABLED, PowerState.SWITCHED_ON
+_READY_TO_SWITCH_ON = PowerState.READY_TO_SWITCH_ON
+_SWITCH_ON_DISABLED, _UNKNOWN = PowerState.SWITCH_ON_DISABLED, PowerState.UNKNOWN
+
+
 class Cia402Drive(CyclicDrive):
     """Driver of one CiA 402 drive in cyclic synchronous torque mode (module docstring), behind
     the CAN HAL's drive contract (``common.can.device.CyclicDrive``).
@@ -177,10 +207,9 @@ class Cia402Drive(CyclicDrive):
     @classmethod
     def bus_cycle_frames(cls, hw, heartbeat: bool) -> list[can.Message]:
         """The HAL's heartbeat (when due), then the SYNC the drives act on."""
-        frames = [sync_frame()]
         if heartbeat:
-            frames.insert(0, heartbeat_frame(hw.heartbeat.node_id, NmtState.OPERATIONAL))
-        return frames
+            return [_operational_heartbeat(hw.heartbeat.node_id), _SYNC]
+        return [_SYNC]
 
     @classmethod
     def from_hardware(cls, table: Cia402Table, hw, bus: can.BusABC, network,
@@ -213,7 +242,13 @@ class Cia402Drive(CyclicDrive):
             raise ValueError(f"{config.name}: node id already on this canopen network")
         self._node = canopen.RemoteNode(config.node_id, cia402_object_dictionary(config.node_id))
         self._network.add_node(self._node)
-        self._ids = cob_ids(config.node_id)
+        self._ids = ids = cob_ids(config.node_id)
+        # what each of this node's ids carries to the host: one dict look-up per frame
+        self._frame_handlers = {
+            ids["tpdo1"]: self._on_tpdo1, ids["tpdo2"]: self._on_tpdo2,
+            ids["tpdo3"]: self._on_tpdo3, ids["emcy"]: self._on_emcy,
+            ids["heartbeat"]: self._on_heartbeat, ids["sdo_tx"]: self._on_sdo_response}
+        self._rpdo1_id = ids["rpdo1"]
         self._max_permille = max_torque_permille(config)
         # 0x606C units per motor rev/s: from the config, or ("si") from 0x60A9 at configure
         self.velocity_units_per_rps: float | None = config.velocity_scale_per_rps
@@ -246,7 +281,7 @@ class Cia402Drive(CyclicDrive):
         self._enabled_reached = False
         self._reset = _Reset.IDLE
         self._reset_done_at_tpdo1: int | None = None
-        self._last_controlword = controlword_for(PowerCommand.DISABLE_VOLTAGE)
+        self._last_controlword = _CW_DISABLE_VOLTAGE
         self._applied_torque_joint_Nm = 0.0
 
     # -- configuration ----------------------------------------------------------------------
@@ -531,8 +566,8 @@ class Cia402Drive(CyclicDrive):
     @property
     def is_enabled(self) -> bool:
         """Enabling was asked for and the drive reports OPERATION_ENABLED, with no fault."""
-        return (self._goal is _Goal.ENABLED and self._enabled_reached
-                and self._state is PowerState.OPERATION_ENABLED and self.fault is None)
+        return (self._goal is _ENABLED and self._enabled_reached
+                and self._state is _OPERATION_ENABLED and self.fault is None)
 
     @property
     def fault_reset_pending(self) -> bool:
@@ -563,30 +598,28 @@ class Cia402Drive(CyclicDrive):
         self._enabled_reached = False
 
     def _controlword(self) -> int:
-        if self._reset is _Reset.DROP:
-            self._reset = _Reset.EDGE
+        if self._reset is _DROP:
+            self._reset = _EDGE
             self._reset_done_at_tpdo1 = None
-            return controlword_for(PowerCommand.DISABLE_VOLTAGE)
-        if self._reset is _Reset.EDGE:
+            return _CW_DISABLE_VOLTAGE
+        if self._reset is _EDGE:
             if self._reset_done_at_tpdo1 is None:
                 # The TPDO1 of the SYNC that carries the edge may still show the state before
                 # it; the one after shows the result.
                 self._reset_done_at_tpdo1 = self.counters.tpdo1 + 2
-            return controlword_for(PowerCommand.FAULT_RESET)
-        if self.fault is not None or self._goal is _Goal.DISABLED:
-            return controlword_for(PowerCommand.DISABLE_VOLTAGE)
-        if self._goal is _Goal.QUICK_STOP:
-            return controlword_for(PowerCommand.QUICK_STOP)
+            return _CW_FAULT_RESET
+        if self.fault is not None or self._goal is _DISABLED:
+            return _CW_DISABLE_VOLTAGE
+        if self._goal is _QUICK_STOP:
+            return _CW_QUICK_STOP
         state = self._state
-        if state is PowerState.SWITCHED_ON:
-            return controlword_for(PowerCommand.ENABLE_OPERATION)
-        if state is PowerState.OPERATION_ENABLED:
-            return controlword_for(PowerCommand.ENABLE_OPERATION)
-        if state is PowerState.READY_TO_SWITCH_ON:
-            return controlword_for(PowerCommand.SWITCH_ON)
-        if state in (PowerState.SWITCH_ON_DISABLED, PowerState.UNKNOWN):
-            return controlword_for(PowerCommand.SHUTDOWN)
-        return controlword_for(PowerCommand.DISABLE_VOLTAGE)  # not ready, quick stop active
+        if state is _OPERATION_ENABLED or state is _SWITCHED_ON:
+            return _CW_ENABLE_OPERATION
+        if state is _READY_TO_SWITCH_ON:
+            return _CW_SWITCH_ON
+        if state is _SWITCH_ON_DISABLED or state is _UNKNOWN:
+            return _CW_SHUTDOWN
+        return _CW_DISABLE_VOLTAGE  # not ready, quick stop active
 
     def _require_configured(self, what: str) -> None:
         if not self._configured:
@@ -608,7 +641,8 @@ class Cia402Drive(CyclicDrive):
         """
         self._require_configured("command_frames")
         try:
-            permille, commanded = joint_torque_to_permille(self.config, torque_joint_Nm)
+            permille, commanded = joint_torque_to_permille(self.config, torque_joint_Nm,
+                                                           bound=self._max_permille)
         except ValueError:
             self.counters.refused += 1
             self._applied_torque_joint_Nm = 0.0
@@ -621,7 +655,7 @@ class Cia402Drive(CyclicDrive):
         self._last_controlword = controlword
         self._applied_torque_joint_Nm = commanded
         self.counters.cycles += 1
-        return [can.Message(arbitration_id=self._ids["rpdo1"], is_extended_id=False,
+        return [can.Message(arbitration_id=self._rpdo1_id, is_extended_id=False,
                             data=encode_rpdo1(controlword, permille))]
 
     @property
@@ -730,42 +764,29 @@ class Cia402Drive(CyclicDrive):
             True when the frame belonged to this node (even if it was garbage).
         """
         try:
-            return self._on_frame(msg)
+            if msg.is_error_frame or msg.is_extended_id:
+                return False
+            handler = self._frame_handlers.get(msg.arbitration_id)
+            if handler is None:
+                return False
+            if msg.is_remote_frame:
+                self.counters.garbage += 1
+            else:
+                handler(msg, bytes(msg.data))
+            return True
         except Exception:  # a bug here must not stop the loop; it is logged and counted
             logger.exception("%s: error handling frame %s", self.config.name, msg)
             self.counters.garbage += 1
             return True
 
-    def _on_frame(self, msg: can.Message) -> bool:
-        if msg.is_error_frame or msg.is_extended_id:
-            return False
-        can_id = msg.arbitration_id
-        ids = self._ids
-        if can_id not in (ids["tpdo1"], ids["tpdo2"], ids["tpdo3"], ids["emcy"],
-                          ids["heartbeat"], ids["sdo_tx"]):
-            return False
-        if msg.is_remote_frame:
+    def _on_sdo_response(self, msg: can.Message, data: bytes) -> None:
+        if len(data) != SDO_LENGTH:
             self.counters.garbage += 1
-            return True
-        data = bytes(msg.data)
-        if can_id == ids["tpdo1"]:
-            self._on_tpdo1(data)
-        elif can_id == ids["tpdo2"]:
-            self._on_tpdo2(data)
-        elif can_id == ids["tpdo3"]:
-            self._on_tpdo3(data)
-        elif can_id == ids["emcy"]:
-            self._on_emcy(data)
-        elif can_id == ids["heartbeat"]:
-            self._on_heartbeat(msg, data)
-        elif len(data) != SDO_LENGTH:
-            self.counters.garbage += 1
-        else:
-            self.counters.sdo_responses += 1
-            self._network.notify(can_id, bytearray(data), msg.timestamp)
-        return True
+            return
+        self.counters.sdo_responses += 1
+        self._network.notify(msg.arbitration_id, bytearray(data), msg.timestamp)
 
-    def _on_tpdo1(self, data: bytes) -> None:
+    def _on_tpdo1(self, msg: can.Message, data: bytes) -> None:
         try:
             statusword, position_counts = decode_tpdo1(data)
         except ValueError:
@@ -782,7 +803,7 @@ class Cia402Drive(CyclicDrive):
         previous, self._state = self._state, state
         if state is not previous:
             logger.info("%s: %s -> %s", self.config.name, previous.name, state.name)
-        if self._reset is _Reset.EDGE:
+        if self._reset is _EDGE:
             done_at = self._reset_done_at_tpdo1
             if done_at is not None and self.counters.tpdo1 >= done_at and (
                     state not in _FAULT_STATES):
@@ -790,17 +811,17 @@ class Cia402Drive(CyclicDrive):
                 self._reset = _Reset.IDLE
                 self._latched_fault = None
             return
-        if self._goal is _Goal.ENABLED:
-            if state is PowerState.OPERATION_ENABLED:
+        if self._goal is _ENABLED:
+            if state is _OPERATION_ENABLED:
                 self._enabled_reached = True
             elif self._enabled_reached:
                 self._latch_fault(f"{self.config.name}: drive left OPERATION_ENABLED on its own "
                                   f"(now {state.name}, statusword 0x{self._statusword:04X})")
         if state in _FAULT_STATES:
-            self._goal = _Goal.DISABLED
+            self._goal = _DISABLED
             self._enabled_reached = False
 
-    def _on_tpdo2(self, data: bytes) -> None:
+    def _on_tpdo2(self, msg: can.Message, data: bytes) -> None:
         try:
             velocity_units, torque_permille = decode_tpdo2(data)
         except ValueError:
@@ -819,7 +840,7 @@ class Cia402Drive(CyclicDrive):
             self._latch_fault(f"{self.config.name}: joint velocity {velocity:.3g} rad/s beyond "
                               f"the limit {self.config.velocity_limit:.3g} rad/s")
 
-    def _on_tpdo3(self, data: bytes) -> None:
+    def _on_tpdo3(self, msg: can.Message, data: bytes) -> None:
         try:
             inputs = decode_tpdo3(data)
         except ValueError:
@@ -830,7 +851,7 @@ class Cia402Drive(CyclicDrive):
             self._digital_inputs = inputs
             self._digital_inputs_sync = self._syncs
 
-    def _on_emcy(self, data: bytes) -> None:
+    def _on_emcy(self, msg: can.Message, data: bytes) -> None:
         try:
             code, register, vendor = decode_emcy(data)
         except ValueError:
@@ -862,20 +883,26 @@ class Cia402Drive(CyclicDrive):
             self._bootup.set()
         self._network.notify(msg.arbitration_id, bytearray(data), msg.timestamp)
 
-    def reading(self) -> DriveReading:
-        """The joint state the drive last reported; ``fresh`` is True when TPDO1 and TPDO2 both
-        arrived since the previous call (the flags are cleared here)."""
+    def joint_sample(self) -> tuple[bool, float, float]:
+        """``(fresh, position_rad, velocity_rad_s)`` of :meth:`reading`, with its bookkeeping
+        (the flags are cleared): what the HAL takes every cycle."""
         config = self.config
         position = (math.nan if self._position_counts is None
                     else counts_to_joint_angle(config, self._position_counts))
         velocity = (math.nan if self._velocity_units is None or self.velocity_units_per_rps
                     is None else velocity_units_to_joint(config, self._velocity_units,
                                                          self.velocity_units_per_rps))
+        new = self._new
+        fresh = new[1] and new[2]  # the joint state; TPDO3 is kept apart
+        new[1] = new[2] = new[3] = False
+        return fresh, position, velocity
+
+    def reading(self) -> DriveReading:
+        """The joint state the drive last reported; ``fresh`` is True when TPDO1 and TPDO2 both
+        arrived since the previous call (the flags are cleared here)."""
+        fresh, position, velocity = self.joint_sample()
         torque = (math.nan if self._torque_permille is None
-                  else permille_to_joint_torque(config, self._torque_permille))
-        fresh = self._new[1] and self._new[2]  # the joint state; TPDO3 is kept apart
-        for number in self._new:
-            self._new[number] = False
+                  else permille_to_joint_torque(self.config, self._torque_permille))
         return DriveReading(position_rad=position, velocity_rad_s=velocity, torque_Nm=torque,
                             statusword=self._statusword, state=self._state, fresh=fresh,
                             emcy=self._last_emcy, nmt_state=self._nmt_state)
