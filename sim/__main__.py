@@ -210,10 +210,10 @@ def _demo(args: argparse.Namespace) -> int:
         print("error: --hardware goes with --slave-hal can", file=sys.stderr)
         return 2
     try:
-        rt = ["--realtime-priority", "50", "--cpu"]
+        rt = demo.realtime_arguments() if args.realtime else {}
         summary = demo.run_demo(args.duration, Path(args.out),
-                                extra_slave=rt + ["1"] if args.realtime else None,
-                                extra_master=rt + ["0"] if args.realtime else None,
+                                extra_slave=rt.get("slave"), extra_master=rt.get("master"),
+                                extra_devices=rt.get("devices"),
                                 slave_hal=args.slave_hal, hardware=args.hardware,
                                 config=args.config, robot=args.robot,
                                 robot_profile=args.robot_profile)
@@ -240,12 +240,17 @@ def _can_devices(args: argparse.Namespace) -> int:
     from common.can.hardware import HardwareConfigError, load_hardware
     from common.hal import HalError
     from common.robots import load_node_setup
+    from common.rtloop import configure_realtime
     from sim.can_devices.host import DEFAULT_DEADMAN, CanDeviceHost, parse_deadman_schedule
     from sim.hal import scenario_from
     from sim.plant import SlavePlant
 
     if args.duration is not None and not args.duration > 0:
         print("error: --duration must be > 0", file=sys.stderr)
+        return 2
+    realtime_error = _realtime_error(args)
+    if realtime_error:
+        print(f"error: {realtime_error}", file=sys.stderr)
         return 2
     if args.hand_force is not None and not (
             all(np.isfinite(args.hand_force)) and np.linalg.norm(args.hand_force) <= 50.0):
@@ -266,6 +271,12 @@ def _can_devices(args: argparse.Namespace) -> int:
     except (HardwareConfigError, ConfigError, HalError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    # Before the buses open and any thread starts: every thread the process makes inherits
+    # the policy and the affinity (common.rtloop.configure_realtime). The emulators stand in
+    # for the drives and the sensor, which answer a SYNC on their own processors; run
+    # real-time, they answer as soon as the frame lands, whatever the loops on this machine do.
+    configure_realtime(priority=args.realtime_priority, lock_memory=args.lock_memory,
+                       cpus=args.cpu)
     model = robot_model.load(node.robot)
     plant = SlavePlant(model.clone(), scenario.slave,
                        scenario.environment_presets[args.environment], node.control.period,
@@ -294,18 +305,54 @@ def _can_devices(args: argparse.Namespace) -> int:
         timer.start()
     print(f"can-devices up: {len(hw.drives)} drives"
           f"{' + F/T sensor' if hw.ft_sensor else ''} on {', '.join(hw.buses)}", flush=True)
+    serving_cpu_s = time.process_time()
     try:
         host.run(stop)
     finally:
+        serving_cpu_s = time.process_time() - serving_cpu_s
         host.stop()
         for bus in buses.values():
             bus.shutdown()
     if args.record:
         host.save_record(args.record)
         print(f"wrote {args.record}", flush=True)
+    per_period = (f", {1e6 * serving_cpu_s / host.steps:.0f} us of CPU per plant period while "
+                  "serving" if host.steps else "")
     print(f"can-devices stopped after {host.steps} plant periods, "
-          f"{time.process_time():.1f} s of CPU", flush=True)
+          f"{time.process_time():.1f} s of CPU{per_period}", flush=True)
     return 0
+
+
+def _realtime_error(args: argparse.Namespace) -> str | None:
+    """What is wrong with ``--realtime-priority`` and ``--cpu`` (None: nothing): a priority
+    outside SCHED_FIFO's range, or a CPU this process may not run on. Settings that are valid
+    but not permitted here (no CAP_SYS_NICE) are left to ``configure_realtime``, which warns
+    and goes on without them, as the nodes do."""
+    import os
+
+    if args.realtime_priority is not None and hasattr(os, "sched_get_priority_min"):
+        low = os.sched_get_priority_min(os.SCHED_FIFO)
+        high = os.sched_get_priority_max(os.SCHED_FIFO)
+        if not low <= args.realtime_priority <= high:
+            return (f"--realtime-priority must be a SCHED_FIFO priority in {low}..{high}, got "
+                    f"{args.realtime_priority}")
+    if args.cpu is not None and hasattr(os, "sched_getaffinity"):
+        allowed = sorted(os.sched_getaffinity(0))
+        wrong = [cpu for cpu in args.cpu if cpu not in allowed]
+        if wrong:
+            return (f"--cpu {wrong[0]}: not a CPU this process may run on (it may use "
+                    f"{', '.join(map(str, allowed))})")
+    return None
+
+
+def _add_realtime_arguments(parser: argparse.ArgumentParser) -> None:
+    """The nodes' real-time options (``python -m slave --help``), for the device emulators."""
+    parser.add_argument("--realtime-priority", type=int, metavar="N",
+                        help="SCHED_FIFO priority of every thread of the process (needs "
+                        "CAP_SYS_NICE; warns and goes on without)")
+    parser.add_argument("--cpu", type=int, action="append", metavar="N",
+                        help="pin the process to this CPU (repeatable)")
+    parser.add_argument("--lock-memory", action="store_true", help="mlockall (needs privilege)")
 
 
 def _sentence(text: str) -> str:
@@ -362,8 +409,10 @@ def main(argv: list[str] | None = None) -> int:
     demo.add_argument("--duration", type=float, default=5.0,
                       help="experiment length after engagement (s, default: %(default)s)")
     demo.add_argument("--realtime", action="store_true",
-                      help="run both loops SCHED_FIFO 50, pinned to CPUs 1 and 0 (needs root or "
-                      "CAP_SYS_NICE; warns and goes on without)")
+                      help="run both loops SCHED_FIFO 50, the slave's pinned to CPU 1 and the "
+                      "master's to CPU 0, and the CAN device emulators, the hardware's stand-in, "
+                      "SCHED_FIFO 60 on the master's CPU (needs root or CAP_SYS_NICE; warns and "
+                      "goes on without)")
     demo.add_argument("--slave-hal", choices=["sim", "can"], default="sim",
                       help="the slave's backend: the simulated plant (sim), or the CAN HAL "
                       "against `python -m sim can-devices` (can; its udp_multicast hardware "
@@ -394,6 +443,7 @@ def main(argv: list[str] | None = None) -> int:
                      "first enabled; default: released, pressed 0.3 s after)")
     dev.add_argument("--record", metavar="FILE", help="save the plant's ground truth at each "
                      "sample (.npz, written at exit; it grows with the run)")
+    _add_realtime_arguments(dev)
     dev.set_defaults(func=_can_devices)
     from sim import plot as plot_command
 

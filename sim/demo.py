@@ -227,6 +227,31 @@ def _percentiles(values: np.ndarray, scale: float = 1e-3) -> dict:
             "p99": float(np.percentile(v, 99)), "max": float(v.max())}
 
 
+#: A cycle that starts more than this after its deadline has missed it (the loop's ``late``).
+ON_TIME_LATENESS_NS = 500_000
+
+
+def deadlines_met(rec: dict, start_ns: int, end_ns: int) -> dict:
+    """A loop's deadlines in ``[start_ns, end_ns)`` and how many were met, from its recording.
+
+    Each recorded cycle carries its deadline's index (``cycle``) and time (``t_ns``), and its
+    start lateness. A deadline is met when a cycle ran for it starting less than
+    ``ON_TIME_LATENESS_NS`` after it. Deadlines the loop skipped (it started a whole period late
+    or more) left no cycle: they count as missed, as do the deadlines of cycles that ran late.
+    ``on_time_fraction`` is ``deadlines_met / deadlines`` (0 without any recorded cycle in the
+    window); ``cycles_recorded_dropped`` is the recording's own loss, counted missed too."""
+    t_ns, cycle, lateness = rec["t_ns"], rec["cycle"], rec["lateness_ns"]
+    window = (t_ns >= start_ns) & (t_ns < end_ns)
+    if not window.any():
+        return {"deadlines": 0, "deadlines_met": 0, "on_time_fraction": 0.0}
+    indices = cycle[window]
+    deadlines = int(indices.max() - indices.min() + 1)
+    met = int(np.count_nonzero(lateness[window] < ON_TIME_LATENESS_NS))
+    return {"deadlines": deadlines, "deadlines_met": met,
+            "on_time_fraction": met / deadlines,
+            "cycles_recorded_dropped": int(float(rec.get("meta_cycles_dropped", 0.0)))}
+
+
 def analyze(slave_npz: Path, master_npz: Path, duration: float,
             truth_npz: Path | None = None) -> dict:
     """The demo summary from the two recordings (module docstring; MCAP or ``.npz``, read by
@@ -272,13 +297,17 @@ def analyze(slave_npz: Path, master_npz: Path, duration: float,
     slave_loop = json.loads(str(s["meta_loop"]))
     master_loop = json.loads(str(m["meta_loop"]))
 
+    end_ns = t0 + int(duration * 1e9)
+
     def loop_summary(loop: dict, rec: dict) -> dict:
-        lateness = rec["lateness_ns"]
+        """A loop's timing in the experiment's window (its rate over its whole run)."""
+        in_run = (rec["t_ns"] >= t0) & (rec["t_ns"] < end_ns)
+        lateness = rec["lateness_ns"][in_run] if in_run.any() else rec["lateness_ns"]
         return {"cycles": loop["cycles"], "rate_hz": 1e6 / loop["mean_period_us"],
                 "lateness_p50_us": float(np.percentile(lateness, 50) / 1e3),
                 "lateness_p99_us": float(np.percentile(lateness, 99) / 1e3),
                 "lateness_max_us": float(lateness.max() / 1e3),
-                "on_time_fraction": float(np.mean(lateness < 500e3)),
+                **deadlines_met(rec, t0, end_ns),
                 "late": loop["late"], "missed": loop["missed"], "overruns": loop["overruns"]}
 
     return {
@@ -460,8 +489,9 @@ def format_summary(summary: dict) -> str:
         lines.append(
             f"  {name:<6} loop  {lp['rate_hz']:.1f} Hz, lateness p50/p99/max "
             f"{lp['lateness_p50_us']:.0f}/{lp['lateness_p99_us']:.0f}/{lp['lateness_max_us']:.0f}"
-            f" us, on time {100 * lp['on_time_fraction']:.2f} %, missed {lp['missed']}, "
-            f"overruns {lp['overruns']}")
+            f" us, deadlines met {100 * lp['on_time_fraction']:.2f} % "
+            f"({lp.get('deadlines_met', '?')} of {lp.get('deadlines', '?')} in the run), "
+            f"skipped {lp['missed']}, overruns {lp['overruns']}")
     if rtt.get("samples"):
         lines.append(f"  RTT (slave side) p50/p99           {rtt['p50']:.0f}/{rtt['p99']:.0f} us")
     for name, key in (("slave", "slave_received"), ("master", "master_received")):
@@ -475,6 +505,10 @@ def format_summary(summary: dict) -> str:
         lines.append(f"  CAN HAL: {hal.get('missed_replies', 0)} missed replies, "
                      f"{hal.get('send_errors', 0)} send errors, {hal.get('error_frames', 0)} "
                      f"error frames, {hal.get('unclaimed_frames', 0)} unclaimed frames")
+        stopped = [ln for ln in summary.get("devices_log", "").splitlines()
+                   if ln.startswith("can-devices stopped")]
+        if stopped:
+            lines.append(f"  device emulators: {stopped[-1][len('can-devices '):]}")
     stop_ns = summary.get("stop_ns")
     lines.append("  supervisor events:")
     for tr in summary["supervisor_events"]:
@@ -493,13 +527,36 @@ def format_summary(summary: dict) -> str:
     return "\n".join(lines)
 
 
+#: ``--realtime``: the loops' SCHED_FIFO priority, and the device emulators' above it (they
+#: stand in for drives and a sensor, which answer a SYNC on their own processors at once).
+LOOP_PRIORITY = 50
+DEVICES_PRIORITY = 60
+#: ``--realtime``: the CPUs of the slave's loop, the master's, and the device emulators (with
+#: the master, whose cycle computes less: bench/can_demo_rt.py measures the choice).
+SLAVE_CPU, MASTER_CPU, DEVICES_CPU = 1, 0, 0
+
+
+def realtime_arguments(devices_cpu: int = DEVICES_CPU,
+                       devices_priority: int = DEVICES_PRIORITY) -> dict[str, list[str]]:
+    """The command-line options of ``python -m sim demo --realtime`` for each process:
+    ``{"slave": [...], "master": [...], "devices": [...]}``."""
+    def options(priority: int, cpu: int) -> list[str]:
+        return ["--realtime-priority", str(priority), "--cpu", str(cpu)]
+
+    return {"slave": options(LOOP_PRIORITY, SLAVE_CPU),
+            "master": options(LOOP_PRIORITY, MASTER_CPU),
+            "devices": options(devices_priority, devices_cpu)}
+
+
 def run_demo(duration: float = 5.0, out: Path | None = None, port: int | None = None,
              extra_slave: list[str] | None = None, extra_master: list[str] | None = None,
              slave_hal: str = "sim", hardware: str | Path | None = None,
              config: str | Path | None = None, robot: str | None = None,
-             robot_profile: str | Path | None = None) -> dict:
+             robot_profile: str | Path | None = None,
+             extra_devices: list[str] | None = None) -> dict:
     """Run the two processes (and, with ``slave_hal="can"``, ``python -m sim can-devices`` on
-    the buses of ``hardware``) and return :func:`analyze`'s summary. ``config`` is a node
+    the buses of ``hardware``, with ``extra_devices`` options) and return :func:`analyze`'s
+    summary (with ``devices_log``, the emulators' last lines, for a CAN run). ``config`` is a node
     config for every process. A ``udp_multicast`` hardware file needs a private network
     namespace (:mod:`common.can.netns`): the caller must already be in one."""
     if slave_hal not in ("sim", "can"):
@@ -524,7 +581,8 @@ def run_demo(duration: float = 5.0, out: Path | None = None, port: int | None = 
                 devices = start_process("sim", ["can-devices", "--hardware", hardware,
                                                 "--environment", "aluminum", "--duration",
                                                 str(duration + 40.0), "--record",
-                                                str(devices_rec), *config_args], devices_log)
+                                                str(devices_rec), *config_args,
+                                                *(extra_devices or [])], devices_log)
                 procs.append(devices)
                 if not wait_for_line(devices_log, "can-devices up", 30.0):
                     raise RuntimeError("the CAN device emulators did not start:\n"
@@ -580,6 +638,8 @@ def run_demo(duration: float = 5.0, out: Path | None = None, port: int | None = 
                                    + devices_log.read_text()[-2000:])
             truth = devices_rec
         summary = analyze(slave_rec, master_rec, duration, truth)
+        if slave_hal == "can":
+            summary["devices_log"] = devices_log.read_text(errors="replace")[-2000:]
         summary["stop_ns"] = stop_ns
         summary["run_health"] = run_health(summary, duration, stop_ns)
         if out is not None:
