@@ -55,7 +55,7 @@ from sim.plant import SlavePlant
 logger = logging.getLogger(__name__)
 
 __all__ = ["CanDeviceHost", "virtual_bus_pair", "parse_deadman_schedule", "DEFAULT_DEADMAN",
-           "tool_wrench_as_mounted_sensor"]
+           "tool_wrench_as_mounted_sensor", "MountedSensor"]
 
 SYNC_ID = 0x080
 
@@ -125,6 +125,28 @@ def tool_wrench_as_mounted_sensor(wrench_tool, mounting_xyz, mounting_rpy) -> np
     torque_about_sensor = torque_tool - np.cross(np.asarray(mounting_xyz, dtype=float),
                                                  force_tool)
     return np.concatenate([R_sensor_tool @ force_tool, R_sensor_tool @ torque_about_sensor])
+
+
+class MountedSensor:
+    """:func:`tool_wrench_as_mounted_sensor` for one mounting, its rotation worked out once:
+    the same arithmetic, operation for operation, so the same floats (the emulated sensor asks
+    for it every cycle, and building the rotation was most of its cost)."""
+
+    def __init__(self, mounting_xyz, mounting_rpy):
+        self.R_sensor_tool = rotation_rpy(mounting_rpy).T
+        self.p = tuple(float(c) for c in np.asarray(mounting_xyz, dtype=float))
+
+    def __call__(self, wrench_tool) -> np.ndarray:
+        wrench_tool = np.asarray(wrench_tool, dtype=float)
+        force_tool, torque_tool = wrench_tool[:3], wrench_tool[3:]
+        px, py, pz = self.p
+        fx, fy, fz = force_tool.tolist()
+        # p x f, component by component as np.cross forms it
+        p_cross_f = np.array([py * fz - pz * fy, pz * fx - px * fz, px * fy - py * fx])
+        out = np.empty(6)
+        out[:3] = self.R_sensor_tool @ force_tool
+        out[3:] = self.R_sensor_tool @ (torque_tool - p_cross_f)
+        return out
 
 
 def virtual_bus_pair(hw: HardwareConfig, tag: str) -> tuple[dict[str, can.BusABC],
@@ -230,9 +252,9 @@ class CanDeviceHost:
         if hw.ft_sensor is not None:
             ft = hw.ft_sensor
             tap = _TapBus(buses[ft.bus])
-            self.ft_sensor = _emulator_factory(ft)(ft, hw, tap, lambda: (
-                tool_wrench_as_mounted_sensor(plant.sensor_wrench(), ft.mounting_xyz,
-                                              ft.mounting_rpy)))
+            mounted = MountedSensor(ft.mounting_xyz, ft.mounting_rpy)
+            self.ft_sensor = _emulator_factory(ft)(ft, hw, tap,
+                                                   lambda: mounted(plant.sensor_wrench()))
             self._emulators[ft.bus].append((tap, self.ft_sensor))
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None

@@ -139,13 +139,18 @@ class AtiSensorEmulator(ThreadedEmulator):
                              dtype=float)
             self._to_gauges = (key, np.linalg.inv(self.matrix) * scale)
         raw = self._to_gauges[1] @ wrench + self.gauge_offsets
-        gauges = np.clip(np.rint(raw), GAUGE_MIN, GAUGE_MAX).astype(int)
+        rounded = np.rint(raw).tolist()
+        if math.isfinite(sum(rounded)):  # as np.clip and astype(int), on six floats
+            gauges = tuple(int(min(max(g, GAUGE_MIN), GAUGE_MAX)) for g in rounded)
+        else:  # what numpy makes of a non-finite wrench, as it always has
+            gauges = tuple(int(g) for g in np.clip(np.rint(raw), GAUGE_MIN,
+                                                   GAUGE_MAX).astype(int))
         status = self.injected_status
-        if np.any(gauges <= GAUGE_MIN) or np.any(gauges >= GAUGE_MAX):
+        if any(g <= GAUGE_MIN or g >= GAUGE_MAX for g in gauges):
             status |= STATUS_GAUGE_SATURATION
         if status & ~STATUS_ANY_ERROR:
             status |= STATUS_ANY_ERROR
-        return tuple(int(g) for g in gauges), status
+        return gauges, status
 
     # -- running -----------------------------------------------------------------------------------
     def thread_name(self) -> str:
