@@ -9,10 +9,10 @@ that the machine's drifting load falls on all of them:
 
 - ``plain``: no real-time settings (the demo without ``--realtime``);
 - ``rt``: ``--realtime`` as shipped, the loops SCHED_FIFO 50 (slave on CPU 1, master on CPU
-  0), the emulators SCHED_FIFO 60 on the master's CPU (``sim.demo.realtime_arguments``);
-- ``rt-devices-cpu1``: the same with the emulators on the slave's CPU;
-- ``rt-devices-float``: the same with the emulators on no CPU in particular (the kernel places
-  a SCHED_FIFO task on the CPU running the lowest priority);
+  0), the emulators SCHED_FIFO 60 pinned to no CPU (the kernel wakes a SCHED_FIFO task on the
+  CPU running the lowest priority, an idle one first; ``sim.demo.realtime_arguments``);
+- ``rt-devices-cpu0``: the same with the emulators pinned to the master's CPU;
+- ``rt-devices-cpu1``: the same with the emulators pinned to the slave's CPU;
 - ``rt-devices-plain``: the loops real-time, the emulators at normal priority (``--realtime``
   before the emulators had real-time options).
 
@@ -47,7 +47,7 @@ from cpu_load import ForeignLoad  # noqa: E402
 
 from sim import demo  # noqa: E402
 
-SETUPS = ("rt", "plain", "rt-devices-cpu1", "rt-devices-float", "rt-devices-plain")
+SETUPS = ("rt", "plain", "rt-devices-cpu0", "rt-devices-cpu1", "rt-devices-plain")
 ROLES = {"slave": "-m slave", "master": "-m master", "devices": "can-devices"}
 _CPU_PER_PERIOD = re.compile(r"([0-9.]+) us of CPU per plant period")
 
@@ -58,11 +58,10 @@ def setup_arguments(setup: str) -> dict[str, list[str] | None]:
         return {"slave": None, "master": None, "devices": None}
     if setup == "rt":
         return demo.realtime_arguments()
+    if setup == "rt-devices-cpu0":
+        return demo.realtime_arguments(devices_cpu=demo.MASTER_CPU)
     if setup == "rt-devices-cpu1":
         return demo.realtime_arguments(devices_cpu=demo.SLAVE_CPU)
-    if setup == "rt-devices-float":
-        devices = demo.realtime_arguments()["devices"]
-        return {**demo.realtime_arguments(), "devices": devices[:2]}
     if setup == "rt-devices-plain":
         return {**demo.realtime_arguments(), "devices": None}
     raise ValueError(f"unknown set-up {setup!r}: one of {', '.join(SETUPS)}")

@@ -411,8 +411,8 @@ def main(argv: list[str] | None = None) -> int:
     demo.add_argument("--realtime", action="store_true",
                       help="run both loops SCHED_FIFO 50, the slave's pinned to CPU 1 and the "
                       "master's to CPU 0, and the CAN device emulators, the hardware's stand-in, "
-                      "SCHED_FIFO 60 on the master's CPU (needs root or CAP_SYS_NICE; warns and "
-                      "goes on without)")
+                      "SCHED_FIFO 60 on any CPU (needs root or CAP_SYS_NICE; warns and goes on "
+                      "without)")
     demo.add_argument("--slave-hal", choices=["sim", "can"], default="sim",
                       help="the slave's backend: the simulated plant (sim), or the CAN HAL "
                       "against `python -m sim can-devices` (can; its udp_multicast hardware "

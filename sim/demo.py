@@ -531,17 +531,24 @@ def format_summary(summary: dict) -> str:
 #: stand in for drives and a sensor, which answer a SYNC on their own processors at once).
 LOOP_PRIORITY = 50
 DEVICES_PRIORITY = 60
-#: ``--realtime``: the CPUs of the slave's loop, the master's, and the device emulators (with
-#: the master, whose cycle computes less: bench/can_demo_rt.py measures the choice).
-SLAVE_CPU, MASTER_CPU, DEVICES_CPU = 1, 0, 0
+#: ``--realtime``: the CPUs of the slave's loop and the master's. The device emulators are
+#: pinned to none (``DEVICES_CPU``): the kernel wakes a SCHED_FIFO task on the CPU running the
+#: lowest priority, an idle one first, so they answer on whichever CPU a loop is not using and
+#: preempt a loop only when both are busy. bench/can_demo_rt.py measures the choice: on the
+#: master's CPU they took the master's deadlines, on the slave's the slave's, unpinned the
+#: slave met the most of its deadlines.
+SLAVE_CPU, MASTER_CPU = 1, 0
+DEVICES_CPU: int | None = None
 
 
-def realtime_arguments(devices_cpu: int = DEVICES_CPU,
+def realtime_arguments(devices_cpu: int | None = DEVICES_CPU,
                        devices_priority: int = DEVICES_PRIORITY) -> dict[str, list[str]]:
     """The command-line options of ``python -m sim demo --realtime`` for each process:
-    ``{"slave": [...], "master": [...], "devices": [...]}``."""
-    def options(priority: int, cpu: int) -> list[str]:
-        return ["--realtime-priority", str(priority), "--cpu", str(cpu)]
+    ``{"slave": [...], "master": [...], "devices": [...]}`` (``devices_cpu`` None: the
+    emulators pinned to no CPU)."""
+    def options(priority: int, cpu: int | None) -> list[str]:
+        return ["--realtime-priority", str(priority)] + ([] if cpu is None
+                                                         else ["--cpu", str(cpu)])
 
     return {"slave": options(LOOP_PRIORITY, SLAVE_CPU),
             "master": options(LOOP_PRIORITY, MASTER_CPU),

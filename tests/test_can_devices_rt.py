@@ -99,7 +99,7 @@ def test_can_devices_runs_every_thread_at_the_priority_and_cpu_asked(tmp_path):
     assert "us of CPU per plant period" in log.read_text() or "after 0 plant" in log.read_text()
 
 
-def test_demo_realtime_runs_the_emulators_above_the_loops_on_the_masters_cpu():
+def test_demo_realtime_runs_the_emulators_above_the_loops_on_any_cpu():
     args = demo.realtime_arguments()
 
     def option(side, name):
@@ -108,7 +108,10 @@ def test_demo_realtime_runs_the_emulators_above_the_loops_on_the_masters_cpu():
 
     assert option("devices", "--realtime-priority") > option("slave", "--realtime-priority")
     assert option("devices", "--realtime-priority") > option("master", "--realtime-priority")
-    assert option("devices", "--cpu") == option("master", "--cpu") != option("slave", "--cpu")
+    assert option("master", "--cpu") != option("slave", "--cpu")
+    assert "--cpu" not in args["devices"]  # the kernel places them (sim.demo.DEVICES_CPU)
+    pinned = demo.realtime_arguments(devices_cpu=0)["devices"]
+    assert pinned[pinned.index("--cpu") + 1] == "0"
 
 
 # -- the watchdog with real-time emulators ----------------------------------------------------
@@ -116,12 +119,13 @@ SIGKILL_WITH_RT_DEVICES = textwrap.dedent("""
     import sys
     sys.path.insert(0, "bench")
     import can_sigkill
+    from sim.demo import realtime_arguments
 
     start = can_sigkill._start
 
-    def start_rt(args, log):  # the emulators SCHED_FIFO 60 on CPU 0, above the slave's 50
+    def start_rt(args, log):  # the emulators as sim demo --realtime runs them
         if "can-devices" in args:
-            args = [*args, "--realtime-priority", "60", "--cpu", "0"]
+            args = [*args, *realtime_arguments()["devices"]]
         return start(args, log)
 
     can_sigkill._start = start_rt
@@ -132,8 +136,8 @@ SIGKILL_WITH_RT_DEVICES = textwrap.dedent("""
 @pytest.mark.skipif(bool(NETNS_REASON), reason=NETNS_REASON or "namespaces available")
 @pytest.mark.skipif(not _can_set_fifo(), reason="needs CAP_SYS_NICE for SCHED_FIFO")
 def test_real_time_emulators_still_take_the_torque_off_when_the_slave_is_killed(tmp_path):
-    """The emulators run above the slave's loop (as ``sim demo --realtime`` runs them), the
-    slave SCHED_FIFO 50: SIGKILL of the slave while the drives apply torque, and each drive's
+    """The emulators run SCHED_FIFO above the slave's loop (as ``sim demo --realtime`` runs
+    them), the slave SCHED_FIFO 50: SIGKILL of the slave while the drives apply torque, and each drive's
     heartbeat watchdog still disables it within the consumer time (80 ms; the bound leaves 70
     ms for a shared 2-CPU machine, as the plain test of tests/test_can_processes.py). Three
     runs; at least one must engage, every one that engaged must end torque-free."""
