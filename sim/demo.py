@@ -5,7 +5,11 @@ port on 127.0.0.1, multicast scouting off), lets the simulated operator drive th
 the aluminum block with position-position + MBFC in real time, then reads both processes'
 recordings and prints (and with ``--json`` writes) a summary: force tracking, RMS error,
 contact stability (the lockstep definitions of :mod:`sim.experiments`, on ground truth), loop
-timing of each side, round-trip time and message loss, and the supervisor's transitions.
+timing of each side in the experiment's window (deadlines met, the skipped ones counted as
+missed: :func:`deadlines_met`), round-trip time and message loss, and the supervisor's
+transitions. With ``slave_hal="can"`` it also runs ``python -m sim can-devices``; with
+``--realtime`` (:func:`realtime_arguments`) the emulators, the hardware's stand-in, run
+SCHED_FIFO above both loops.
 
 Both processes run on one host, so their monotonic clocks are the same clock: the recordings
 line up on ``t_ns`` and one-way latencies can be read from the send timestamps.
