@@ -1,6 +1,7 @@
 """The slave's deadlines on the CAN HAL against the emulated devices, by scheduling set-up.
 
-``python bench/can_demo_rt.py [--runs 3] [--duration 5] [--setups rt,plain,...] [--json FILE]``
+``python bench/can_demo_rt.py [--runs 3] [--duration 5] [--setups rt,plain,floor,...]
+[--quiet-wait-s S] [--json FILE]``
 (as root: the demo's ``udp_multicast`` buses need a private network namespace, which it makes
 by running itself in one) runs ``python -m sim demo --slave-hal can`` (``sim.demo.run_demo``:
 ``python -m slave --hal can``, ``python -m master --hal sim`` and ``python -m sim can-devices``
@@ -15,6 +16,12 @@ that the machine's drifting load falls on all of them:
 - ``rt-devices-cpu1``: the same with the emulators pinned to the slave's CPU;
 - ``rt-devices-plain``: the loops real-time, the emulators at normal priority (``--realtime``
   before the emulators had real-time options).
+
+- ``floor``, ``floor+N``: the floor of the CAN path on this machine, in the same rounds: no
+  node and no Zenoh, only the CAN HAL's read and write (zero torque) in a
+  ``common.rtloop.RateLoop`` at the node's period, SCHED_FIFO 50 on the slave's CPU, against the
+  emulators run as ``rt`` runs them, for the experiment's duration; ``floor+N`` busy-waits N us
+  between the read and the write, where the node would compute.
 
 Per set-up it prints the median and the range over the runs of: the slave's deadlines met in
 the experiment's window (a deadline is met when a cycle started less than 500 us after it;
@@ -47,8 +54,105 @@ from cpu_load import ForeignLoad  # noqa: E402
 
 from sim import demo  # noqa: E402
 
-SETUPS = ("rt", "plain", "rt-devices-cpu0", "rt-devices-cpu1", "rt-devices-plain")
-ROLES = {"slave": "-m slave", "master": "-m master", "devices": "can-devices"}
+SETUPS = ("rt", "plain", "rt-devices-cpu0", "rt-devices-cpu1", "rt-devices-plain", "floor",
+          "floor+N")
+ROLES = {"slave": "-m slave", "master": "-m master", "devices": "can-devices",
+         "floor": "--hal-loop"}
+
+
+def floor_busy_us(setup: str) -> float | None:
+    """N of a ``floor+N`` set-up (0 for ``floor``), None for the others."""
+    if setup == "floor":
+        return 0.0
+    if setup.startswith("floor+"):
+        try:
+            busy = float(setup[len("floor+"):])
+        except ValueError:
+            return None
+        return busy if 0.0 <= busy < 1e6 else None
+    return None
+
+
+def hal_loop(seconds: float, busy_us: float, hardware: str) -> dict:
+    """The floor's loop (module docstring), in this process: its deadlines and timing."""
+    import numpy as np_
+
+    from common.can.hal import CanSlaveHal
+    from common.config import NodeConfig
+    from common.rtloop import RateLoop, configure_realtime
+
+    configure_realtime(priority=demo.LOOP_PRIORITY, cpus=[demo.SLAVE_CPU])
+    node = NodeConfig()
+    hal = CanSlaveHal(node, hardware)
+    hal.configure()
+    hal.activate()
+    zero = np_.zeros(len(hal.drives))
+    busy_ns = int(busy_us * 1e3)
+
+    def step(cycle: int, _deadline_ns: int) -> None:
+        hal.read(cycle)
+        until = time.perf_counter_ns() + busy_ns
+        while time.perf_counter_ns() < until:
+            pass
+        if hal.state.name == "ACTIVE":  # a fault (missed replies) ends the torque, not the loop
+            hal.write(cycle, zero)
+
+    try:
+        stats = RateLoop(step, node.control.period, spin_s=50e-6).run(duration_s=seconds)
+    finally:
+        state = hal.state.name
+        missed_replies = hal.missed_replies
+        hal.cleanup()
+    deadlines = stats.cycles + stats.missed
+    return {"deadlines": deadlines, "deadlines_met": stats.cycles - stats.late,
+            "cycles": stats.cycles, "skipped": stats.missed, "state": state,
+            "compute_p50_us": stats.compute_p50_us, "compute_p99_us": stats.compute_p99_us,
+            "missed_replies": missed_replies, "mean_period_us": stats.mean_period_us}
+
+
+def one_floor_run(setup: str, busy_us: float, duration: float) -> dict:
+    import subprocess
+    import tempfile
+
+    rt_before = foreign_realtime_threads()
+    load = ForeignLoad()
+    children = ChildCpu()
+    hardware = str(demo.DEFAULT_CAN_HARDWARE)
+    with tempfile.TemporaryDirectory(prefix="twoport-canfloor-") as tmp:
+        log = Path(tmp) / "devices.log"
+        devices = demo.start_process("sim", ["can-devices", "--hardware", hardware,
+                                             "--environment", "aluminum", "--duration",
+                                             str(duration + 40.0),
+                                             *demo.realtime_arguments()["devices"]], log)
+        try:
+            if not demo.wait_for_line(log, "can-devices up", 30.0):
+                raise RuntimeError("the emulators did not start: " + log.read_text()[-500:])
+            loop = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--hal-loop",
+                                   str(duration), str(busy_us), hardware],
+                                  capture_output=True, text=True, timeout=duration + 60)
+        finally:
+            demo.stop_processes([devices], timeout_s=10.0)
+        devices_log = log.read_text(errors="replace")
+    load.stop()
+    cores = children.stop()
+    lines = [ln for ln in loop.stdout.splitlines() if ln.startswith("{")]
+    if loop.returncode != 0 or not lines:
+        return {"setup": setup, "failed": (loop.stdout + loop.stderr)[-500:],
+                "foreign_cores": load.cores}
+    r = json.loads(lines[-1])
+    cpu = _CPU_PER_PERIOD.findall(devices_log)
+    return {"setup": setup, "floor": r,
+            "slave_deadlines_met_pct": 100 * r["deadlines_met"] / max(1, r["deadlines"]),
+            "slave_deadlines": r["deadlines"], "slave_deadlines_met": r["deadlines_met"],
+            "master_deadlines_met_pct": float("nan"),
+            "slave_rate_hz": 1e6 / r["mean_period_us"] if r["mean_period_us"] else 0.0,
+            "missed_replies_per_cycle": r["missed_replies"] / max(1, r["cycles"]),
+            "devices_cpu_us_per_period": float(cpu[-1]) if cpu else float("nan"),
+            "faults": [] if r["state"] == "ACTIVE" else [f"HAL {r['state']}"],
+            "slave_cores": cores["floor"], "master_cores": float("nan"),
+            "devices_cores": cores["devices"], "foreign_cores": load.cores,
+            "foreign_share": load.foreign,
+            "foreign_rt_threads": sorted(set(rt_before) | set(foreign_realtime_threads()))}
 _CPU_PER_PERIOD = re.compile(r"([0-9.]+) us of CPU per plant period")
 
 
@@ -149,8 +253,11 @@ class ChildCpu:
 
 
 def one_run(setup: str, duration: float, quiet_wait_s: float = 0.0) -> dict:
-    extra = setup_arguments(setup)
     waited = wait_for_no_foreign_realtime(quiet_wait_s) if quiet_wait_s > 0 else 0.0
+    busy = floor_busy_us(setup)
+    if busy is not None:
+        return {**one_floor_run(setup, busy, duration), "waited_s": waited}
+    extra = setup_arguments(setup)
     rt_before = foreign_realtime_threads()
     load = ForeignLoad()
     children = ChildCpu()
@@ -183,12 +290,12 @@ def one_run(setup: str, duration: float, quiet_wait_s: float = 0.0) -> dict:
             "foreign_rt_threads": sorted(set(rt_before) | set(rt_after))}
 
 
-ROWS = (("slave deadlines met (%)", "slave_deadlines_met_pct", "{:.2f}"),
+ROWS = (("slave (floor: loop) deadlines met (%)", "slave_deadlines_met_pct", "{:.2f}"),
         ("master deadlines met (%)", "master_deadlines_met_pct", "{:.2f}"),
         ("slave rate in the run (Hz)", "slave_rate_hz", "{:.0f}"),
         ("CAN missed replies per cycle", "missed_replies_per_cycle", "{:.4f}"),
         ("emulators' CPU per period (us)", "devices_cpu_us_per_period", "{:.0f}"),
-        ("slave process (CPUs)", "slave_cores", "{:.2f}"),
+        ("slave (floor: loop) process (CPUs)", "slave_cores", "{:.2f}"),
         ("master process (CPUs)", "master_cores", "{:.2f}"),
         ("emulators' process (CPUs)", "devices_cores", "{:.2f}"),
         ("foreign load (CPUs)", "foreign_cores", "{:.2f}"))
@@ -198,7 +305,7 @@ def report(results: dict[str, list[dict]], runs: int, duration: float) -> str:
     lines = [f"slave --hal can against sim can-devices, {runs} run(s) of {duration:g} s per "
              "set-up, interleaved: median [min, max]"]
     setups = list(results)
-    lines.append(f"  {'':32s}" + "".join(f"{s:>26s}" for s in setups))
+    lines.append(f"  {'':38s}" + "".join(f"{s:>26s}" for s in setups))
     for label, key, fmt in ROWS:
         cells = []
         for setup in setups:
@@ -206,7 +313,7 @@ def report(results: dict[str, list[dict]], runs: int, duration: float) -> str:
             cells.append("-" if v.size == 0 else
                          f"{fmt.format(np.median(v))} [{fmt.format(v.min())}, "
                          f"{fmt.format(v.max())}]")
-        lines.append(f"  {label:32s}" + "".join(f"{c:>26s}" for c in cells))
+        lines.append(f"  {label:38s}" + "".join(f"{c:>26s}" for c in cells))
     for setup in setups:
         for i, r in enumerate(results[setup]):
             if "failed" in r:
@@ -229,19 +336,25 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--runs", type=int, default=3, help="runs per set-up (default: 3)")
     parser.add_argument("--duration", type=float, default=5.0,
                         help="each run's experiment after engagement (s, default: 5)")
-    parser.add_argument("--setups", default="rt,plain",
-                        help=f"comma-separated, of {', '.join(SETUPS)} (default: rt,plain)")
+    parser.add_argument("--setups", default="rt,plain,floor",
+                        help=f"comma-separated, of {', '.join(SETUPS)} (N in us; default: "
+                        "rt,plain,floor)")
     parser.add_argument("--quiet-wait-s", type=float, default=0.0, metavar="S",
                         help="before each run, wait up to S s until no other process on the "
                         "machine runs real-time threads (default: 0, do not wait)")
     parser.add_argument("--json", help="also write every run's figures to this file")
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["--hal-loop"]:  # the floor's loop, run by one_floor_run
+        seconds, busy_us, hardware = float(argv[1]), float(argv[2]), argv[3]
+        print(json.dumps(hal_loop(seconds, busy_us, hardware)), flush=True)
+        return 0
     args = parser.parse_args(argv)
     setups = [s.strip() for s in args.setups.split(",") if s.strip()]
     if args.runs < 1:
         parser.error("--runs must be >= 1")
     if not 0.5 <= args.duration <= 600:
         parser.error("--duration must be in [0.5, 600] s")
-    unknown = [s for s in setups if s not in SETUPS]
+    unknown = [s for s in setups if s not in SETUPS and floor_busy_us(s) is None]
     if unknown or not setups:
         parser.error(f"--setups: unknown {unknown or setups}; choose from {', '.join(SETUPS)}")
     from common.can import netns
@@ -254,8 +367,7 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         import subprocess
 
-        argv = [sys.executable, str(Path(__file__).resolve()),
-                *(sys.argv[1:] if argv is None else argv)]
+        argv = [sys.executable, str(Path(__file__).resolve()), *argv]
         return subprocess.run(netns.command_in_private_namespace(argv)).returncode
     results: dict[str, list[dict]] = {s: [] for s in setups}
     for i in range(args.runs):
