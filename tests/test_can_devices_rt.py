@@ -137,10 +137,11 @@ SIGKILL_WITH_RT_DEVICES = textwrap.dedent("""
 @pytest.mark.skipif(not _can_set_fifo(), reason="needs CAP_SYS_NICE for SCHED_FIFO")
 def test_real_time_emulators_still_take_the_torque_off_when_the_slave_is_killed(tmp_path):
     """The emulators run SCHED_FIFO above the slave's loop (as ``sim demo --realtime`` runs
-    them), the slave SCHED_FIFO 50: SIGKILL of the slave while the drives apply torque, and each drive's
-    heartbeat watchdog still disables it within the consumer time (80 ms; the bound leaves 70
-    ms for a shared 2-CPU machine, as the plain test of tests/test_can_processes.py). Three
-    runs; at least one must engage, every one that engaged must end torque-free."""
+    them), the slave SCHED_FIFO 50: SIGKILL of the slave while the drives apply torque, and
+    each drive's heartbeat watchdog still disables it within the consumer time (80 ms; the
+    bound leaves 70 ms for a shared 2-CPU machine, as the plain test of
+    tests/test_can_processes.py). Three runs; at least one must engage, every one that engaged
+    must end torque-free."""
     from common.can import netns
 
     script = tmp_path / "sigkill_rt.py"
