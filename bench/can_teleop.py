@@ -4,8 +4,8 @@
 runs use ``udp_multicast`` in a private network namespace) runs ``python -m sim demo`` and
 ``python -m sim demo --slave-hal can`` ``--runs`` times each and prints, per backend, the median
 and the range over the runs of: force tracking, steady contact and operator force, RMS position
-error, contact stability (runs stable / runs), the slave loop's rate and cycles on time, and the
-CAN HAL's missed replies per cycle.
+error, contact stability (runs stable / runs), the slave loop's rate and deadlines met (a
+skipped deadline missed), and the CAN HAL's missed replies per cycle.
 
 On the CAN side the emulated plant advances one control period per SYNC, so when the slave
 loop cannot keep its rate the slave's world runs slower than the master's: the rate is part of
@@ -28,7 +28,7 @@ ROWS = (("force tracking F_e/F_h", "force_tracking_ratio", "{:.3f}"),
         ("RMS position error (mm)", "rms_position_error_mm", "{:.2f}"),
         ("peak contact force (N)", "peak_contact_force_N", "{:.1f}"),
         ("slave loop rate (Hz)", "slave_rate_hz", "{:.0f}"),
-        ("slave cycles on time (%)", "slave_on_time_pct", "{:.1f}"),
+        ("slave deadlines met (%)", "slave_on_time_pct", "{:.1f}"),
         ("CAN missed replies per cycle", "missed_per_cycle", "{:.4f}"))
 
 
