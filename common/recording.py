@@ -26,13 +26,21 @@ run's metadata as ``meta_*`` entries, the way the demo and ``python -m sim plot`
 
 from __future__ import annotations
 
+import builtins
 import collections
 import glob
 import json
+import keyword
 import logging
 import math
+import mmap
 import os
-import threading
+import pickle
+import select
+import socket
+import struct
+import subprocess
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -256,25 +264,6 @@ def _finite_or_none(value):
     return value
 
 
-def _fill(message: dict, values: dict, fields: list[tuple[str, int]]) -> None:
-    """Put each field of ``values`` into ``message``: numpy arrays as they are (serialized by
-    orjson), a scalar given for an array field as that many copies (NaN: unknown)."""
-    for name, size in fields:
-        value = values[name]
-        if size:
-            if type(value) is np.ndarray:
-                if value.shape != (size,):
-                    raise ValueError(f"{name}: shape {value.shape}, expected ({size},)")
-                if not value.flags.c_contiguous:
-                    value = np.ascontiguousarray(value)
-            elif isinstance(value, (list, tuple)):
-                if len(value) != size:
-                    raise ValueError(f"{name}: {len(value)} values, expected {size}")
-            else:
-                value = [float(value)] * size
-        message[name] = value
-
-
 def _schema(side: str, topic: Topic) -> dict:
     title = f"{SCHEMA_PREFIX}.{side}.{topic.name}"
     if not topic.per_cycle:
@@ -328,10 +317,66 @@ class Recorder:
         np.savez(path, **arrays)
 
 
+# -- the shared ring -------------------------------------------------------------------------------
+# One row per cycle: the header (t_ns, cycle, seq) as int64, then every per-cycle field as float64
+# (an array field takes ``size`` slots; integers and booleans are exact in a float64), in the
+# order of the topics and their fields. Before the rows, a control block of int64 counters: the
+# node writes the first cache line, the recorder process the second.
+CTRL_QUEUED = 0  # node: cycles put into the ring (the recorder reads up to here)
+CTRL_DROPPED = 1  # node: cycles it dropped (ring full, or the recording failed)
+CTRL_STATUS_DROPPED = 2  # node: status messages it could not hand over
+CTRL_TAKEN = 8  # recorder: cycles taken out of the ring (the node may reuse their rows)
+CTRL_WRITTEN = 9  # recorder: cycles encoded and written
+CTRL_HIGH_WATER = 10  # recorder: most cycles waiting in the ring at once
+CTRL_FILES = 11  # recorder: MCAP files opened so far
+CTRL_FAILED = 12  # recorder: 1 once it cannot write any more
+CTRL_BYTES = 128
+HEADER_SLOTS = len(HEADER)
+
+
+@dataclass(frozen=True)
+class RingField:
+    """Where one field lives in a ring row (slots counted after the header)."""
+
+    name: str
+    start: int
+    size: int  # 0: a scalar (one slot)
+    kind: str
+
+
+def ring_fields(topics: tuple[Topic, ...]) -> tuple[RingField, ...]:
+    """The per-cycle fields of ``topics`` in ring order."""
+    out, start = [], 0
+    for t in topics:
+        if not t.per_cycle:
+            continue
+        for f in t.fields:
+            out.append(RingField(f.name, start, f.size, f.kind))
+            start += max(1, f.size)
+    return tuple(out)
+
+
+def ring_row_bytes(fields: tuple[RingField, ...]) -> int:
+    return 8 * (HEADER_SLOTS + sum(max(1, f.size) for f in fields))
+
+
+def file_name(options: RecordingOptions, index: int) -> Path:
+    """The MCAP file ``index`` of a recording (``STEM_NNNN.mcap`` when it rotates)."""
+    path = Path(options.path)
+    if not (options.rotate_bytes or options.rotate_s):
+        return path
+    return path.with_name(f"{path.stem}_{index:04d}.mcap")
+
+
+class RecordingError(RuntimeError):
+    """The recorder process could not start (it reports why), or did not answer in time."""
+
+
 # -- the recording ---------------------------------------------------------------------------------
 class Recording:
     """A node's recording (module docstring): :meth:`add` once per cycle, on the loop's thread;
-    the files and the live server are written on a writer thread.
+    the files and the live server are written by a recorder process
+    (``common.recorder_process``), which this starts and waits for.
 
     Args:
         side: "slave" or "master" (the topics are ``/<side>/<topic>``).
@@ -339,79 +384,295 @@ class Recording:
         options: where it goes.
         period_s: the loop period (decimation of the live stream).
         metadata: strings written at the start of each MCAP file (robot, law, ...).
+
+    Raises:
+        OSError, RuntimeError, ValueError: the recorder could not open the file or the live
+            server (e.g. the port is taken), as the SDK raised it, before any cycle.
     """
 
     CHUNK_BYTES = 262_144  # MCAP chunk (uncompressed): on disk within ~0.3 s at 1 kHz
-    STATUS_QUEUE = 1000  # status messages waiting at most (50 s at 20 Hz)
+    START_TIMEOUT_S = 60.0  # the recorder process opens its files and server within this
+    CLOSE_TIMEOUT_S = 30.0  # ... and finishes them within this once told to close
+    CHECK_EVERY = 256  # cycles between two looks at the recorder process from add()
+    MESSAGE_BYTES = 1 << 20  # largest message on the pipe (a status, the closing metadata)
 
     def __init__(self, side: str, topics: tuple[Topic, ...], options: RecordingOptions,
                  period_s: float, metadata: dict[str, str] | None = None):
         names = [f.name for t in topics for f in t.fields]
         if len(set(names)) != len(names) or {f.name for f in HEADER} & set(names):
             raise ValueError("field names must be unique across topics and not a header's")
+        bad = [n for n in names if not n.isidentifier() or keyword.iskeyword(n)]
+        if bad:
+            raise ValueError(f"field names must be Python identifiers: {bad}")
         self.side, self.options, self.period_s = side, options, period_s
         self.topics = topics
-        self._metadata = dict(metadata or {})  # as given, for the .npz
-        self.metadata = {k: str(v) for k, v in self._metadata.items()}  # MCAP: strings
-        self._cycle_topics = [t for t in topics if t.per_cycle]
-        self._encoders = [(t, [(f.name, f.size) for f in t.fields]) for t in self._cycle_topics]
-        self._queue: collections.deque = collections.deque()
-        self._status: collections.deque = collections.deque()
+        self._metadata = dict(metadata or {})
+        self.metadata = {k: str(v) for k, v in self._metadata.items()}
+        self.fields = ring_fields(topics)
+        self.capacity = options.queue_cycles
+        self._row = ring_row_bytes(self.fields)
+        self.queued = 0  # cycles put into the ring
+        self._dropped = 0  # cycles this side dropped (the ring full, or the recording failed)
         self.status_dropped = 0
-        self.queued = self.written = self.dropped = self.high_water = 0
-        self._reported_dropped = 0
-        self._live_every = max(1, round(1.0 / (options.live_rate_hz * period_s)))
-        self.file_index = -1
-        self.files: list[Path] = []
         self.error = ""
-        self._failed = False
-        self._in_flight = False  # a cycle taken from the queue and not yet written
-        self._mcap_context = self._live_context = None
-        self._writer = self._server = None
-        self._channels: dict[str, tuple] = {}  # topic -> (mcap channel, live channel)
-        self._base_channels: dict[str, tuple] = {}
-        self._npz: Recorder | None = None
-        self._last_report_ns = None
-        path = options.path
-        if path is not None and path.endswith(".npz"):
-            shapes = {f.name: () for f in HEADER}
-            for t in self._cycle_topics:
-                shapes.update({f.name: (f.size,) if f.size else () for f in t.fields})
-            self._npz = Recorder(max(1000, round(60.0 / period_s)), shapes)
+        self._failed = False  # nothing more goes into the ring
+        self._recorder_down = False  # the recorder failed or is gone: the ring is not drained
+        self._closed = False
+        self._stopped = False  # close() has begun: nothing more goes into the ring
+        self._status_warned = False
+        self._limit = self.capacity  # add() rereads the recorder's progress only past this
+        self._live_port: int | None = None
+        self._ctrl = struct.Struct("<q")
+        self._memory, memory_fd = self._ring_memory(CTRL_BYTES + self.capacity * self._row)
+        self._sock, child_sock = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
         try:
-            self._open_sdk()
-        except BaseException:  # e.g. the live port is taken: leave no half-open file
-            if self._writer is not None:
-                self._writer.close()
+            self.process = self._start(child_sock, memory_fd)
+        finally:
+            child_sock.close()
+            os.close(memory_fd)
+        self.pid = self.process.pid
+        self.add = self._make_add()  # the per-cycle hand-over, one pack of one row
+
+    # -- start -----------------------------------------------------------------------------------
+    @staticmethod
+    def _ring_memory(size: int) -> tuple[mmap.mmap, int]:
+        """Shared memory without a name (``memfd``): nothing to unlink, whoever dies; touched
+        once here so the loop never takes a page fault on it."""
+        fd = os.memfd_create("twoport-recording", os.MFD_CLOEXEC)
+        try:
+            os.ftruncate(fd, size)
+            memory = mmap.mmap(fd, size)
+        except BaseException:
+            os.close(fd)
             raise
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name=f"{side}-recording",
-                                        daemon=True)
-        self._thread.start()
+        np.frombuffer(memory, dtype=np.uint8)[:] = 0
+        return memory, fd
+
+    def _start(self, child_sock: socket.socket, memory_fd: int) -> subprocess.Popen:
+        """Start the recorder process and wait until it has opened everything (or says why it
+        could not: raised here, as the SDK raised it)."""
+        env = dict(os.environ)
+        # the recorder runs this very code: the folder that holds this package comes first
+        code_root = str(Path(__file__).resolve().parents[1])
+        env["PYTHONPATH"] = os.pathsep.join(p for p in (code_root, env.get("PYTHONPATH")) if p)
+        process = subprocess.Popen(
+            [sys.executable, "-m", "common.recorder_process", str(child_sock.fileno()),
+             str(memory_fd)], pass_fds=(child_sock.fileno(), memory_fd),
+            stdin=subprocess.DEVNULL, env=env, start_new_session=True)
+        config = {"side": self.side, "topics": self.topics, "options": self.options,
+                  "period_s": self.period_s, "metadata": self._metadata,
+                  "capacity": self.capacity, "chunk_bytes": self.CHUNK_BYTES,
+                  "log_level": logging.getLogger().getEffectiveLevel()}
+        try:
+            self._sock.send(pickle.dumps(config))
+            reply = self._receive(self.START_TIMEOUT_S, process)
+        except BaseException:
+            self._reap(process, 0.0)
+            self._sock.close()
+            raise
+        if reply is None or reply[0] != "ready":
+            self._reap(process, 5.0)
+            self._sock.close()
+            if reply is None:
+                raise RecordingError(f"the recorder process did not start within "
+                                     f"{self.START_TIMEOUT_S:.0f} s (exit code "
+                                     f"{process.returncode})")
+            _, kind, message = reply
+            exc_type = getattr(builtins, kind, None)
+            if not (isinstance(exc_type, type) and issubclass(exc_type, Exception)):
+                exc_type = RecordingError
+            raise exc_type(message)
+        self._live_port = reply[1]
+        self._sock.setblocking(False)
+        logger.debug("recording: recorder process %d", process.pid)
+        return process
+
+    def _receive(self, timeout_s: float, process: subprocess.Popen) -> tuple | None:
+        """The recorder's next message, waiting at most ``timeout_s``; None if none came (it
+        exited, or the time ran out)."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return None
+            ready, _, _ = select.select([self._sock], [], [], min(left, 0.1))
+            if ready:
+                data = self._sock.recv(self.MESSAGE_BYTES)
+                return pickle.loads(data) if data else None
+            if process.poll() is not None:
+                return None
+
+    @staticmethod
+    def _reap(process: subprocess.Popen, timeout_s: float) -> None:
+        try:
+            process.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait()
+
+    def _make_add(self):
+        """``add(**values)`` for these topics: the values packed into the cycle's ring row with
+        one ``struct.pack_into`` (an array field's numbers in its slots, a scalar given for an
+        array field repeated: NaN for unknown), then the count bumped. Anything that does not
+        pack (a missing field, a wrong shape, a non-number) is refused: the recording fails, the
+        cycle is dropped and counted, and nothing is raised to the loop."""
+        params, parts = [], []
+        for f in self.fields:
+            params.append(f"{f.name}=_MISSING")
+            if f.size:
+                n = f.name
+                parts.append(f"*({n}.tolist() if type({n}) is _ndarray else {n} "
+                             f"if type({n}) in _SEQUENCES else ({n},) * {f.size})")
+            else:
+                parts.append(f.name)
+        values = ", ".join(f"{f.name!r}: {f.name}" for f in (*HEADER[:2], *self.fields))
+        source = (
+            f"def add(*, t_ns, cycle, {', '.join(params)}, **_extra):\n"
+            f"    i = _rec.queued\n"
+            f"    if i >= _rec._limit and not _rec._room():\n"
+            f"        return\n"
+            f"    try:\n"
+            f"        if _extra:\n"
+            f"            raise TypeError(f'not a field of the topics: {{sorted(_extra)}}')\n"
+            f"        _pack(_memory, {CTRL_BYTES} + i % {self.capacity} * {self._row}, t_ns, "
+            f"cycle, i + _rec._dropped, {', '.join(parts)})\n"
+            f"    except Exception as exc:\n"
+            f"        _rec._refuse(exc, {{{values}}})\n"
+            f"        return\n"
+            f"    i += 1\n"
+            f"    _rec.queued = i\n"
+            f"    _count(_memory, {8 * CTRL_QUEUED}, i)\n"
+            f"    if not i % {self.CHECK_EVERY}:\n"
+            f"        _rec._check()\n")
+        row = struct.Struct(f"<{HEADER_SLOTS}q{self._row // 8 - HEADER_SLOTS}d")
+        namespace = {"_rec": self, "_memory": self._memory, "_pack": row.pack_into,
+                     "_count": self._ctrl.pack_into, "_MISSING": _MISSING,
+                     "_ndarray": np.ndarray, "_SEQUENCES": frozenset((tuple, list))}
+        exec(compile(source, f"<Recording.add of {self.side}>", "exec"), namespace)
+        add = namespace["add"]
+        add.__doc__ = Recording.add.__doc__
+        return add
 
     # -- on the loop's thread ---------------------------------------------------------------------
-    def add(self, **values) -> None:
+    def add(self, **values) -> None:  # replaced per instance by _make_add
         """Hand one cycle over (its ``t_ns``, ``cycle`` and every field of the topics).
 
-        The values are read later, on the writer thread: pass scalars or arrays nobody changes
-        afterwards (a copy of one its owner updates in place). A full queue drops the cycle and
-        counts it (:attr:`dropped`)."""
-        queue = self._queue
-        seq = self.queued + self.dropped
-        if self._failed or len(queue) >= self.options.queue_cycles:
-            self.dropped += 1
+        The numbers are copied into the shared ring at once (arrays may be changed afterwards).
+        A full ring (the recorder fell ``queue_cycles`` behind) drops the cycle and counts it
+        (:attr:`dropped`); so does a recording that failed. Never raises, never blocks."""
+        raise NotImplementedError  # pragma: no cover
+
+    def _room(self) -> bool:
+        """The ring looked full: reread how far the recorder got. False (the cycle dropped and
+        counted) if it is full indeed or the recording is over."""
+        if not (self._failed or self._stopped):
+            taken = self._ctrl.unpack_from(self._memory, 8 * CTRL_TAKEN)[0]
+            self._limit = taken + self.capacity
+            if self.queued < self._limit:
+                return True
+            self._check()
+        self._dropped += 1
+        self._ctrl.pack_into(self._memory, 8 * CTRL_DROPPED, self._dropped)
+        return False
+
+    def _refuse(self, exc: Exception, values: dict) -> None:
+        """A cycle whose values do not fit the topics: the recording stops taking cycles (those
+        already in the ring are still written)."""
+        self._dropped += 1
+        self._ctrl.pack_into(self._memory, 8 * CTRL_DROPPED, self._dropped)
+        what = _what_does_not_fit(self.fields, values) or f"{type(exc).__name__}: {exc}"
+        self._fail(f"cycle {values.get('cycle')}: {what}")
+
+    def _fail(self, error: str, recorder_down: bool = False) -> None:
+        if not self._failed:
+            logger.error("recording failed (%s); cycles from now on are dropped (counted)",
+                         error)
+        if not self.error or recorder_down and not self._recorder_down:
+            self.error = error
+        self._failed = True
+        self._recorder_down = self._recorder_down or recorder_down
+        self._limit = -1  # every later add() goes to _room(): dropped, counted
+
+    def _check(self) -> None:
+        """The recorder's messages, its failure flag, and whether it still runs."""
+        if self._recorder_down or self._closed:
             return
-        values["seq"] = seq
-        queue.append(values)
-        self.queued += 1
+        self._poll_messages()
+        if self._recorder_down:
+            return
+        if self._ctrl.unpack_from(self._memory, 8 * CTRL_FAILED)[0]:
+            self._fail("the recorder process failed (see its log)", recorder_down=True)
+        elif self.process.poll() is not None:
+            self._fail(f"the recorder process exited (code {self.process.returncode})",
+                       recorder_down=True)
+
+    def _poll_messages(self) -> None:
+        while True:
+            try:
+                data = self._sock.recv(self.MESSAGE_BYTES)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                data = b""
+            if not data:
+                return
+            message = pickle.loads(data)
+            if message[0] == "failed":
+                self._fail(message[1], recorder_down=True)
 
     def add_status(self, t_ns: int, status: dict) -> None:
-        """The node's status dictionary, as published (a fresh dict each time); counted, not
-        queued, when the writer is that far behind."""
-        if self._failed or len(self._status) >= self.STATUS_QUEUE:
-            self.status_dropped += 1
+        """The node's status dictionary, as published; counted, not handed over, when the
+        recorder is that far behind (the pipe is full) or the recording failed."""
+        self._check()
+        if self._recorder_down or self._closed:
+            self._status_lost()
             return
-        self._status.append((t_ns, status))
+        try:
+            self._sock.send(pickle.dumps(("status", t_ns, status), pickle.HIGHEST_PROTOCOL))
+        except BlockingIOError:  # the recorder is that far behind
+            self._status_lost()
+        except (OSError, pickle.PicklingError, TypeError, AttributeError) as exc:
+            self._status_lost()
+            self._check()
+            if not (self._recorder_down or self._status_warned):
+                self._status_warned = True
+                logger.warning("recording: a status message could not be handed over (%s: "
+                               "%s); counted in status_dropped", type(exc).__name__, exc)
+
+    def _status_lost(self) -> None:
+        self.status_dropped += 1
+        self._ctrl.pack_into(self._memory, 8 * CTRL_STATUS_DROPPED, self.status_dropped)
+
+    # -- counters ----------------------------------------------------------------------------------
+    def _recorder_count(self, slot: int) -> int:
+        return self._ctrl.unpack_from(self._memory, 8 * slot)[0]
+
+    @property
+    def written(self) -> int:
+        """Cycles the recorder has encoded and written."""
+        return self._recorder_count(CTRL_WRITTEN)
+
+    @property
+    def dropped(self) -> int:
+        """Cycles not recorded: dropped here, and those in the ring a failed recorder did not
+        write."""
+        lost = self.queued - self.written if self._recorder_down else 0
+        return self._dropped + lost
+
+    @property
+    def high_water(self) -> int:
+        return self._recorder_count(CTRL_HIGH_WATER)
+
+    @property
+    def files(self) -> list[Path]:
+        """The MCAP files opened so far."""
+        if self.options.path is None or not self.options.path.endswith(".mcap"):
+            return []
+        return [file_name(self.options, i) for i in range(self._recorder_count(CTRL_FILES))]
+
+    @property
+    def file_index(self) -> int:
+        return len(self.files) - 1
 
     def counters(self) -> dict:
         """For the node's status: what was handed over, written and dropped."""
@@ -421,194 +682,72 @@ class Recording:
 
     @property
     def live_port(self) -> int | None:
-        return None if self._server is None else self._server.port
+        return None if self._closed else self._live_port
 
+    # -- close ---------------------------------------------------------------------------------
     def close(self, **meta) -> None:
-        """Stop the writer thread after it has written everything queued; finish the files
-        (``meta`` goes into the MCAP's closing metadata record and the ``.npz``)."""
-        self._stop.set()
-        self._thread.join()
-        if not self._failed:
+        """Have the recorder write everything in the ring and finish the files (``meta`` goes
+        into the MCAP's closing metadata record and the ``.npz``); wait for it to exit (at most
+        :attr:`CLOSE_TIMEOUT_S`, then it is killed and the error recorded). Never raises."""
+        if self._closed:
+            return
+        self._check()
+        self._stopped = True  # nothing more goes in: the count the recorder reads is final
+        self._limit = -1
+        done = None
+        if not self._recorder_down:
             try:
-                self._drain()  # whatever came after the thread's last pass
-            except Exception as exc:  # noqa: BLE001 - finish the files all the same
-                self._fail(exc)
+                self._sock.setblocking(True)
+                self._sock.settimeout(self.CLOSE_TIMEOUT_S)
+                self._sock.send(pickle.dumps(("close", meta), pickle.HIGHEST_PROTOCOL))
+                self._sock.setblocking(False)
+                while True:
+                    done = self._receive(self.CLOSE_TIMEOUT_S, self.process)
+                    if done is None or done[0] == "done":
+                        break
+                    if done[0] == "failed":
+                        self._fail(done[1], recorder_down=True)
+            except (OSError, pickle.PicklingError, TypeError) as exc:
+                self._fail(f"closing the recording: {type(exc).__name__}: {exc}",
+                           recorder_down=True)
+            if done is None and not self._recorder_down:
+                self._fail("the recorder process did not finish the recording within "
+                           f"{self.CLOSE_TIMEOUT_S:.0f} s", recorder_down=True)
+        self._closed = True
+        self._reap(self.process, 5.0 if done else 0.0)
+        self._sock.close()
+        if done is not None and done[1]:  # the recorder failed while finishing
+            self._fail(done[1], recorder_down=True)
         if self.dropped:
-            logger.warning("recording: %d cycles dropped in all (the writer fell behind)",
-                           self.dropped)
-        final = {**meta, "cycles_queued": self.queued, "cycles_written": self.written,
-                 "cycles_dropped": self.dropped, "status_dropped": self.status_dropped}
-        self._report(force=True)
-        if self._writer is not None:
-            self._writer.write_metadata(METADATA_NAME, {
-                **self.metadata, **{k: str(v) for k, v in final.items()}})
-            self._writer.close()
-            self._writer = None
-        if self._server is not None:
-            self._server.stop()
-            self._server = None
-        if self._npz is not None:
-            self._npz.save(self.options.path, **self._metadata, **final)
+            logger.warning("recording: %d cycles dropped in all (the recorder fell behind or "
+                           "failed)", self.dropped)
 
-    # -- the writer thread ------------------------------------------------------------------------
-    def _open_sdk(self) -> None:
-        o = self.options
-        mcap = o.path is not None and o.path.endswith(".mcap")
-        if not (mcap or o.live_port is not None):
-            return
-        import foxglove
 
-        topics = [*self.topics, RECORDING_TOPIC]
-        if mcap:
-            self._mcap_context = foxglove.Context()
-        if o.live_port is not None:
-            self._live_context = foxglove.Context()
-        for t in topics:
-            schema = _schema(self.side, t)
-            name = f"/{self.side}/{t.name}"
-            self._channels[t.name] = tuple(
-                None if ctx is None else foxglove.Channel(name, schema=schema, context=ctx)
-                for ctx in (self._mcap_context, self._live_context))
-        # the SDK's channel objects without their Python wrapper (bytes in: one call less)
-        self._base_channels = {name: tuple(None if c is None else c.base for c in pair)
-                               for name, pair in self._channels.items()}
-        if mcap:
-            self._rotate(None)
-        if o.live_port is not None:
-            self._server = foxglove.start_server(
-                name=f"twoport {self.side}", host=o.live_host, port=o.live_port,
-                context=self._live_context)
-            logger.info("live view: foxglove.websocket.v1 on ws://%s:%d", o.live_host,
-                        self._server.port)
-
-    def _rotate(self, t_ns: int | None) -> None:
-        import foxglove
-
-        if self._writer is not None:
-            self._writer.write_metadata(f"{METADATA_NAME}.next", {
-                "next_file": self._file_name(self.file_index + 1).name})
-            self._writer.close()
-        self.file_index += 1
-        path = self._file_name(self.file_index)
-        self._writer = foxglove.open_mcap(path, allow_overwrite=True,
-                                          context=self._mcap_context,
-                                          writer_options=self._write_options())
-        self._writer.write_metadata(f"{METADATA_NAME}.start", {
-            **self.metadata, "side": self.side, "file_index": str(self.file_index)})
-        self.files.append(path)
-        self._file_t0_ns = t_ns
-        self._file_checked = 0
-        if self.file_index:
-            logger.info("recording: now writing %s", path)
-
-    def _write_options(self):
-        """Zstd chunks of ``CHUNK_BYTES`` (uncompressed), smaller when rotating by a size that
-        would hold only a few of them, so a file's size follows what was logged."""
-        from foxglove.mcap import MCAPWriteOptions
-
-        chunk = self.CHUNK_BYTES
-        if self.options.rotate_bytes:
-            chunk = max(16_384, min(chunk, self.options.rotate_bytes // 2))
-        return MCAPWriteOptions(chunk_size=chunk, compression_threads=0)
-
-    def _file_name(self, index: int) -> Path:
-        o = self.options
-        path = Path(o.path)
-        if not (o.rotate_bytes or o.rotate_s):
-            return path
-        return path.with_name(f"{path.stem}_{index:04d}.mcap")
-
-    def _rotation_due(self, t_ns: int) -> bool:
-        o = self.options
-        if self._file_t0_ns is None:
-            self._file_t0_ns = t_ns
-        if o.rotate_s and t_ns - self._file_t0_ns >= o.rotate_s * 1e9:
-            return True
-        if o.rotate_bytes:
-            self._file_checked += 1
-            if self._file_checked >= 100:  # a stat every 100 cycles
-                self._file_checked = 0
-                try:
-                    return os.path.getsize(self.files[-1]) >= o.rotate_bytes
-                except OSError:
-                    return False
-        return False
-
-    def _run(self) -> None:
-        while not self._stop.wait(self.options.flush_interval_s):
+def _what_does_not_fit(fields: tuple[RingField, ...], values: dict) -> str:
+    """Which value of a refused cycle does not fit its field, in words ("" if none seems to)."""
+    for f in (*HEADER[:2], *fields):
+        value = values[f.name]
+        if value is _MISSING:
+            return f"{f.name}: missing"
+        if f.size and isinstance(value, np.ndarray):
+            if value.shape != (f.size,):
+                return f"{f.name}: shape {value.shape}, expected ({f.size},)"
+            items = value.tolist()
+        elif f.size and isinstance(value, (list, tuple)):
+            if len(value) != f.size:
+                return f"{f.name}: {len(value)} values, expected {f.size}"
+            items = value
+        else:
+            items = [value]
+        for item in items:
             try:
-                self._drain()
-                self._report()
-            except Exception as exc:  # noqa: BLE001 - the recorder must never stop the node
-                self._fail(exc)
-                return
+                float(item)
+            except (TypeError, ValueError):
+                return f"{f.name}: not a number ({type(item).__name__})"
+    return ""
 
-    def _fail(self, exc: Exception) -> None:
-        """The writer cannot go on: every cycle from now on is dropped and counted."""
-        self.error = f"{type(exc).__name__}: {exc}"
-        logger.error("recording failed (%s); cycles from now on are dropped (counted)",
-                     self.error, exc_info=exc)
-        self._failed = True
-        self.dropped += len(self._queue) + self._in_flight  # the cycle it failed on too
-        self._in_flight = False
-        self._queue.clear()
 
-    def _drain(self) -> None:
-        queue, status = self._queue, self._status
-        self.high_water = max(self.high_water, len(queue))
-        offset = self.options.log_time_offset_ns
-        rotating = self._writer is not None and (self.options.rotate_bytes
-                                                 or self.options.rotate_s)
-        while queue:
-            values = queue.popleft()
-            self._in_flight = True
-            t_ns, cycle, seq = int(values["t_ns"]), int(values["cycle"]), values["seq"]
-            if self._npz is not None:
-                self._npz.add(**values)
-            if self._channels:
-                if rotating and self._rotation_due(t_ns):
-                    self._rotate(t_ns)
-                live = self._live_context is not None and cycle % self._live_every == 0
-                log_time = t_ns + offset
-                for topic, fields in self._encoders:
-                    message = {"t_ns": t_ns, "cycle": cycle, "seq": seq}
-                    _fill(message, values, fields)
-                    data = orjson.dumps(message, option=JSON_OPTIONS)
-                    mcap_channel, live_channel = self._base_channels[topic.name]
-                    if mcap_channel is not None:
-                        mcap_channel.log(data, log_time)
-                    if live:
-                        live_channel.log(data, log_time)
-            self.written += 1
-            self._in_flight = False
-        while status:
-            t_ns, st = status.popleft()
-            if self._channels:
-                self._log_both("status", _json_bytes(_finite_or_none(st)), t_ns + offset)
-        if self.dropped > self._reported_dropped:
-            logger.warning("recording: %d cycles dropped so far (queue of %d full)",
-                           self.dropped, self.options.queue_cycles)
-            self._reported_dropped = self.dropped
-            self._report(force=True)
-
-    def _log_both(self, topic: str, data: bytes, log_time: int) -> None:
-        for channel in self._channels[topic]:
-            if channel is not None:
-                channel.log(data, log_time=log_time)
-
-    def _report(self, force: bool = False) -> None:
-        now = time.monotonic_ns()
-        if not self._channels or (not force and self._last_report_ns is not None
-                                  and now - self._last_report_ns < 1e9):
-            return
-        self._last_report_ns = now
-        c = self.counters()
-        message = {"queued": c["queued"], "written": c["written"], "dropped": c["dropped"],
-                   "queue_high_water": c["queue_high_water"],
-                   "file_index": max(0, self.file_index)}
-        self._log_both("recording", _json_bytes(message),
-                       time.time_ns() if self.options.log_time_offset_ns else now)
-
+_MISSING = object()  # a field not given to add()
 
 # -- reading back ----------------------------------------------------------------------------------
 def load(path: str | Path) -> dict[str, np.ndarray]:
