@@ -11,7 +11,9 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
+import os
 import re
+import signal
 import socket
 import struct
 import subprocess
@@ -427,11 +429,35 @@ def test_the_foxglove_layout_refers_to_recorded_channels_and_fields():
     assert sorted(placed) == sorted(layout["configById"])
 
 
-def test_the_file_of_a_killed_slave_is_read_up_to_the_cut(tmp_path, caplog):
-    """SIGKILL leaves an MCAP without its summary: :func:`load` reads the chunks on disk."""
+def recorder_processes(parent_pid: int) -> list[int]:
+    """The recorder processes (``common.recorder_process``) whose parent is ``parent_pid``."""
+    found = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            text = stat.read_text()
+            cmdline = (stat.parent / "cmdline").read_bytes()
+        except OSError:
+            continue
+        ppid = int(text[text.rindex(")") + 2:].split()[1])
+        if ppid == parent_pid and b"common.recorder_process" in cmdline:
+            found.append(int(stat.parent.name))
+    return found
+
+
+def process_gone(pid: int) -> bool:
+    """The process has exited (no such process, or a zombie nobody reaped yet)."""
+    try:
+        text = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return True
+    return text[text.rindex(")") + 2] in "ZX"
+
+
+def start_recording_slave(path: Path) -> tuple[subprocess.Popen, int]:
+    """``python -m slave --record PATH`` running alone, once an MCAP chunk is on disk; the
+    slave's process and its recorder's pid."""
     import time
 
-    path = tmp_path / "slave.mcap"
     proc = subprocess.Popen([sys.executable, "-m", "slave", "--hal", "sim", "--listen",
                              f"tcp/127.0.0.1:{free_port()}", "--record", str(path)], cwd=ROOT,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -440,9 +466,54 @@ def test_the_file_of_a_killed_slave_is_read_up_to_the_cut(tmp_path, caplog):
         while time.monotonic() < deadline and not (path.exists()
                                                    and path.stat().st_size > 100_000):
             time.sleep(0.1)
-    finally:
+        recorders = recorder_processes(proc.pid)
+        assert len(recorders) == 1, recorders
+    except BaseException:
         proc.kill()
         proc.wait()
+        raise
+    return proc, recorders[0]
+
+
+def wait_gone(pid: int, timeout_s: float) -> bool:
+    import time
+
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and not process_gone(pid):
+        time.sleep(0.05)
+    return process_gone(pid)
+
+
+def test_the_recorder_of_a_killed_slave_finishes_the_file_and_exits(tmp_path, caplog):
+    """SIGKILL of the node: its recorder process sees it gone, writes what the node handed
+    over, and finishes the file (summary, closing metadata), then exits (no orphan)."""
+    path = tmp_path / "slave.mcap"
+    proc, recorder = start_recording_slave(path)
+    proc.kill()
+    proc.wait()
+    assert wait_gone(recorder, 30.0), "the recorder process outlived its node"
+    with caplog.at_level(logging.WARNING, logger="common.recording"):
+        data = load(path)
+    assert "cut short" not in caplog.text
+    summary, messages, metadata = read_mcap(path)  # a complete file: summary and footer
+    assert summary is not None and summary.statistics.message_count > 0
+    assert metadata["twoport"]["node_lost"] == "true"
+    written = int(metadata["twoport"]["cycles_written"])
+    assert written == int(metadata["twoport"]["cycles_queued"]) > 100
+    assert metadata["twoport"]["cycles_dropped"] == "0"
+    np.testing.assert_array_equal(data["seq"], np.arange(written))
+    assert str(data["meta_side"]) == "slave" and str(data["meta_robot"]) == "paper_2dof"
+
+
+def test_a_file_cut_by_power_loss_is_read_up_to_the_cut(tmp_path, caplog):
+    """Node and recorder killed at once (SIGKILL to both, as a power loss): the MCAP has no
+    summary; :func:`load` reads the chunks on disk, with a warning."""
+    path = tmp_path / "slave.mcap"
+    proc, recorder = start_recording_slave(path)
+    os.kill(recorder, signal.SIGKILL)
+    proc.kill()
+    proc.wait()
+    assert wait_gone(recorder, 30.0)
     with caplog.at_level(logging.WARNING, logger="common.recording"):
         data = load(path)
     assert "cut short" in caplog.text
