@@ -345,14 +345,13 @@ class RingField:
 
 
 def ring_fields(topics: tuple[Topic, ...]) -> tuple[RingField, ...]:
-    """The per-cycle fields of ``topics`` in ring order."""
+    """The per-cycle fields of ``topics`` in ring order: the scalars, then the arrays (so the
+    header and the scalars are one run of slots)."""
+    fields = [f for t in topics if t.per_cycle for f in t.fields]
     out, start = [], 0
-    for t in topics:
-        if not t.per_cycle:
-            continue
-        for f in t.fields:
-            out.append(RingField(f.name, start, f.size, f.kind))
-            start += max(1, f.size)
+    for f in sorted(fields, key=lambda f: f.size > 0):
+        out.append(RingField(f.name, start, f.size, f.kind))
+        start += max(1, f.size)
     return tuple(out)
 
 
@@ -422,7 +421,7 @@ class Recording:
         self._status_warned = False
         self._limit = self.capacity  # add() rereads the recorder's progress only past this
         self._live_port: int | None = None
-        self._ctrl = struct.Struct("<q")
+        self._ctrl = struct.Struct("@q")
         self._memory, memory_fd = self._ring_memory(CTRL_BYTES + self.capacity * self._row)
         self._sock, child_sock = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
         try:
@@ -431,7 +430,7 @@ class Recording:
             child_sock.close()
             os.close(memory_fd)
         self.pid = self.process.pid
-        self.add = self._make_add()  # the per-cycle hand-over, one pack of one row
+        self.add = self._make_add()  # the per-cycle hand-over: one row written
 
     # -- start -----------------------------------------------------------------------------------
     @staticmethod
@@ -511,47 +510,70 @@ class Recording:
             process.wait()
 
     def _make_add(self):
-        """``add(**values)`` for these topics: the values packed into the cycle's ring row with
-        one ``struct.pack_into`` (an array field's numbers in its slots, a scalar given for an
-        array field repeated: NaN for unknown), then the count bumped. Anything that does not
-        pack (a missing field, a wrong shape, a non-number) is refused: the recording fails, the
-        cycle is dropped and counted, and nothing is raised to the loop."""
-        params, parts = [], []
-        for f in self.fields:
-            params.append(f"{f.name}=_MISSING")
-            if f.size:
-                n = f.name
-                parts.append(f"*({n}.tolist() if type({n}) is _ndarray else {n} "
-                             f"if type({n}) in _SEQUENCES else ({n},) * {f.size})")
-            else:
-                parts.append(f.name)
+        """``add(**values)`` for these topics, written out for them (as ``dataclasses`` writes
+        its methods): the header and every number packed into the cycle's ring row with one
+        ``struct.pack_into`` (an array's numbers through ``tolist``, a tuple as it is, a scalar
+        given for an array field repeated: NaN for unknown), then the count bumped. A value
+        that does not pack takes :meth:`_add_slowly`, which converts it (a list, an integer
+        array) or refuses it (a missing field, a wrong shape, a non-number): the recording
+        fails, the cycle is dropped and counted, and nothing is raised to the loop."""
+        parts = []
+        for f in self.fields:  # in ring order
+            n = f.name
+            parts.append(f"*({n}.tolist() if type({n}) is _ndarray else {n} if type({n}) is "
+                         f"tuple else ({n},) * {f.size})" if f.size else n)
         values = ", ".join(f"{f.name!r}: {f.name}" for f in (*HEADER[:2], *self.fields))
-        source = (
-            f"def add(*, t_ns, cycle, {', '.join(params)}, **_extra):\n"
-            f"    i = _rec.queued\n"
-            f"    if i >= _rec._limit and not _rec._room():\n"
-            f"        return\n"
-            f"    try:\n"
-            f"        if _extra:\n"
-            f"            raise TypeError(f'not a field of the topics: {{sorted(_extra)}}')\n"
-            f"        _pack(_memory, {CTRL_BYTES} + i % {self.capacity} * {self._row}, t_ns, "
-            f"cycle, i + _rec._dropped, {', '.join(parts)})\n"
-            f"    except Exception as exc:\n"
-            f"        _rec._refuse(exc, {{{values}}})\n"
-            f"        return\n"
-            f"    i += 1\n"
-            f"    _rec.queued = i\n"
-            f"    _count(_memory, {8 * CTRL_QUEUED}, i)\n"
-            f"    if not i % {self.CHECK_EVERY}:\n"
-            f"        _rec._check()\n")
-        row = struct.Struct(f"<{HEADER_SLOTS}q{self._row // 8 - HEADER_SLOTS}d")
+        source = "\n".join([
+            f"def add(*, t_ns, cycle, {', '.join(f'{f.name}=_MISSING' for f in self.fields)}, "
+            "**_extra):",
+            "    i = _rec.queued",
+            "    if i >= _rec._limit and not _rec._room():",
+            "        return",
+            f"    offset = {CTRL_BYTES} + i % {self.capacity} * {self._row}",
+            "    try:",
+            "        if _extra:",
+            "            raise TypeError",
+            f"        _pack(_memory, offset, t_ns, cycle, i + _rec._dropped, {', '.join(parts)})",
+            "    except Exception:",
+            f"        if not _rec._add_slowly(offset, {{{values}, '_extra': _extra}}):",
+            "            return",
+            "    i += 1",
+            "    _rec.queued = i",
+            f"    _count(_memory, {8 * CTRL_QUEUED}, i)",
+            f"    if not i % {self.CHECK_EVERY}:",
+            "        _rec._check_flag()", ""])
+        # native byte order and sizes (the recorder reads the rows on this machine, as numpy
+        # int64 and float64): the fastest pack
+        row = struct.Struct(f"@{HEADER_SLOTS}q{self._row // 8 - HEADER_SLOTS}d")
         namespace = {"_rec": self, "_memory": self._memory, "_pack": row.pack_into,
                      "_count": self._ctrl.pack_into, "_MISSING": _MISSING,
-                     "_ndarray": np.ndarray, "_SEQUENCES": frozenset((tuple, list))}
+                     "_ndarray": np.ndarray}
         exec(compile(source, f"<Recording.add of {self.side}>", "exec"), namespace)
         add = namespace["add"]
         add.__doc__ = Recording.add.__doc__
         return add
+
+    def _add_slowly(self, offset: int, values: dict) -> bool:
+        """The row of a cycle whose values the fast path did not pack, or False (refused: the
+        cycle dropped and counted, the recording failed)."""
+        extra = values.pop("_extra")
+        what = (f"not a field of the topics: {sorted(extra)}" if extra
+                else _what_does_not_fit(self.fields, values))
+        if not what:
+            try:
+                row = np.empty(self._row // 8 - HEADER_SLOTS)
+                for f in self.fields:
+                    row[f.start:f.start + max(1, f.size)] = values[f.name]
+                struct.pack_into(f"@{HEADER_SLOTS}q", self._memory, offset, values["t_ns"],
+                                 values["cycle"], self.queued + self._dropped)
+                self._memory[offset + 8 * HEADER_SLOTS:offset + self._row] = row.tobytes()
+                return True
+            except (TypeError, ValueError, OverflowError, struct.error) as exc:
+                what = f"{type(exc).__name__}: {exc}"
+        self._dropped += 1
+        self._ctrl.pack_into(self._memory, 8 * CTRL_DROPPED, self._dropped)
+        self._fail(f"cycle {values.get('cycle')}: {what}")
+        return False
 
     # -- on the loop's thread ---------------------------------------------------------------------
     def add(self, **values) -> None:  # replaced per instance by _make_add
@@ -575,14 +597,6 @@ class Recording:
         self._ctrl.pack_into(self._memory, 8 * CTRL_DROPPED, self._dropped)
         return False
 
-    def _refuse(self, exc: Exception, values: dict) -> None:
-        """A cycle whose values do not fit the topics: the recording stops taking cycles (those
-        already in the ring are still written)."""
-        self._dropped += 1
-        self._ctrl.pack_into(self._memory, 8 * CTRL_DROPPED, self._dropped)
-        what = _what_does_not_fit(self.fields, values) or f"{type(exc).__name__}: {exc}"
-        self._fail(f"cycle {values.get('cycle')}: {what}")
-
     def _fail(self, error: str, recorder_down: bool = False) -> None:
         if not self._failed:
             logger.error("recording failed (%s); cycles from now on are dropped (counted)",
@@ -592,6 +606,12 @@ class Recording:
         self._failed = True
         self._recorder_down = self._recorder_down or recorder_down
         self._limit = -1  # every later add() goes to _room(): dropped, counted
+
+    def _check_flag(self) -> None:
+        """The recorder's failure flag (from add(): no system call)."""
+        if not self._recorder_down and self._ctrl.unpack_from(self._memory,
+                                                              8 * CTRL_FAILED)[0]:
+            self._check()
 
     def _check(self) -> None:
         """The recorder's messages, its failure flag, and whether it still runs."""
@@ -607,6 +627,8 @@ class Recording:
                        recorder_down=True)
 
     def _poll_messages(self) -> None:
+        """The recorder's messages waiting on the socket (a failure it reports; its end of the
+        socket closed: it is gone)."""
         while True:
             try:
                 data = self._sock.recv(self.MESSAGE_BYTES)
@@ -615,6 +637,10 @@ class Recording:
             except OSError:
                 data = b""
             if not data:
+                code = self.process.poll()
+                self._fail("the recorder process exited" + ("" if code is None
+                                                             else f" (code {code})"),
+                           recorder_down=True)
                 return
             message = pickle.loads(data)
             if message[0] == "failed":

@@ -141,13 +141,13 @@ def test_a_killed_recorder_makes_every_later_cycle_dropped_and_counted(tmp_path)
     assert rec.written == 100
     os.kill(rec.pid, signal.SIGKILL)
     rec.process.wait(timeout=30)
-    total = 100 + 2 * Recording.CHECK_EVERY
-    for k in range(100, total):
+    rec.add(**master_cycle(100))  # not yet seen: queued, and lost with the recorder
+    rec.add_status(0, {"side": "master"})  # the node's 20 Hz call looks at the recorder
+    assert "exited" in rec.error and rec.status_dropped == 1
+    total = 200
+    for k in range(101, total):
         rec.add(**master_cycle(k))  # never raises
-    assert "exited" in rec.error
     assert rec.written == 100 and rec.written + rec.dropped == total
-    rec.add_status(0, {"side": "master"})
-    assert rec.status_dropped == 1
     rec.close()  # does not raise either
     assert rec.written + rec.dropped == total
 
