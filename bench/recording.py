@@ -25,7 +25,13 @@ The code measured is whichever ``common`` comes first on the path: this checkout
 one's with ``PYTHONPATH=OTHER_CHECKOUT`` (to compare two versions with the same bench; the
 first line printed says which).
 
-    python bench/recording.py [--runs 3] [--seconds 4] [--modes off,mcap] [--json FILE]
+With ``--realtime PRIO`` the bench sets itself up as ``python -m slave --realtime-priority PRIO
+--cpu CPU`` does, before the recordings start: SCHED_FIFO and pinned to one CPU. The foreign
+load then cannot preempt the loop, and what is left of its lateness is the machine's and the
+recording's: a writer thread on the loop's CPU at the loop's priority, holding the GIL.
+
+    python bench/recording.py [--runs 3] [--seconds 4] [--modes off,mcap] [--realtime 80]
+                              [--json FILE]
 """
 
 from __future__ import annotations
@@ -53,7 +59,7 @@ import common  # noqa: E402
 from common.config import NodeConfig  # noqa: E402
 from common.process import GIL_SWITCH_INTERVAL_S  # noqa: E402
 from common.recording import Recording, RecordingOptions  # noqa: E402
-from common.rtloop import RateLoop  # noqa: E402
+from common.rtloop import RateLoop, configure_realtime  # noqa: E402
 from sim.config import ExperimentConfig, NetworkConfig  # noqa: E402
 from sim.hal import SimMasterHal, SimSlaveHal  # noqa: E402
 from sim.lockstep import Lockstep  # noqa: E402
@@ -88,6 +94,14 @@ def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def _normal_priority(pid: int) -> None:
+    try:
+        os.sched_setscheduler(pid, os.SCHED_OTHER, os.sched_param(0))
+        os.sched_setaffinity(pid, range(os.cpu_count() or 1))
+    except OSError:
+        pass
 
 
 def time_hand_over(rec, capacity: int) -> np.ndarray:
@@ -143,6 +157,7 @@ def run_once(mode: str, seconds: float, tmp: Path) -> dict:
             if live is not None and side == "slave":
                 viewer = subprocess.Popen([sys.executable, "-c", VIEWER, str(live)],
                                           stdout=subprocess.PIPE, text=True)
+                _normal_priority(viewer.pid)  # not at the loop's priority on its CPU
                 viewer.stdout.readline()  # subscribed
     pair.start()
     loop = RateLoop(lambda i, t: pair.step(), 1e-3, history=cycles, spin_s=50e-6)
@@ -205,6 +220,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seconds", type=float, default=4.0)
     parser.add_argument("--modes", default=",".join(MODES),
                         help="comma-separated, from: " + ", ".join(MODES))
+    parser.add_argument("--realtime", type=int, metavar="PRIO",
+                        help="run as the nodes do with --realtime-priority PRIO --cpu CPU: "
+                        "SCHED_FIFO and pinned before the recordings start (their threads "
+                        "inherit it; a recorder process drops it)")
+    parser.add_argument("--cpu", type=int, default=(os.cpu_count() or 1) - 1,
+                        help="the CPU of --realtime (default: the last)")
     parser.add_argument("--json", metavar="FILE")
     args = parser.parse_args(argv)
     modes = [m for m in args.modes.split(",") if m]
@@ -213,6 +234,9 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"modes from {MODES}, 'off' among them (the floor); not {sorted(unknown)}")
     sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)  # as the nodes run
     print(f"code measured: {Path(common.__file__).resolve().parent}", flush=True)
+    if args.realtime is not None:
+        setup = configure_realtime(priority=args.realtime, cpus=[args.cpu])
+        print(f"real time: {setup}", flush=True)
     results = []
     with tempfile.TemporaryDirectory(prefix="twoport-bench-rec-") as tmp:
         for run in range(args.runs):

@@ -322,33 +322,27 @@ class RecorderProcess:
             self.report(force=True)
 
     def _log_rows(self, rows_i: np.ndarray, rows_f: np.ndarray) -> None:
-        """Each cycle's topics as JSON messages, to the MCAP file and (decimated) live."""
+        """Each cycle's topics as JSON messages, to the MCAP file and (decimated) live. The
+        rows are converted a field (a column of the block) at a time, not a number at a time."""
         o = self.options
         offset = o.log_time_offset_ns
         rotating = self._writer is not None and (o.rotate_bytes or o.rotate_s)
         live_every = self.live_every if self._live_context is not None else 0
         dumps, channels = orjson.dumps, self._base_channels
-        for header, values in zip(rows_i[:, :HEADER_SLOTS].tolist(), rows_f.tolist(),
-                                  strict=True):
-            t_ns, cycle, seq = header
+        topics = [(channels[topic], [(name, _column(rows_f[:, first:first + size] if size
+                                                    else rows_f[:, first], kind))
+                                     for name, first, size, kind in plan])
+                  for topic, plan in self.plans]
+        for j, (t_ns, cycle, seq) in enumerate(rows_i[:, :HEADER_SLOTS].tolist()):
             if rotating and self._rotation_due(t_ns):
                 self._rotate(t_ns)
             live = live_every and cycle % live_every == 0
             log_time = t_ns + offset
-            for topic, plan in self.plans:
+            for (mcap_channel, live_channel), columns in topics:
                 message = {"t_ns": t_ns, "cycle": cycle, "seq": seq}
-                for name, first, size, kind in plan:
-                    if size:
-                        value = values[first:first + size]
-                        if kind != "number":
-                            value = [_typed(v, kind) for v in value]
-                    else:
-                        value = values[first]
-                        if kind != "number":
-                            value = _typed(value, kind)
-                    message[name] = value
+                for name, column in columns:
+                    message[name] = column[j]
                 data = dumps(message, option=JSON_OPTIONS)
-                mcap_channel, live_channel = channels[topic]
                 if mcap_channel is not None:
                     mcap_channel.log(data, log_time)
                 if live:
@@ -435,11 +429,20 @@ class RecorderProcess:
         np.savez(self.options.path, **arrays)
 
 
-def _typed(value: float, kind: str):
-    """A ring slot (float64) as the field's JSON type (non-finite: null)."""
+def _column(block: np.ndarray, kind: str) -> list:
+    """One field of a block of rows (float64) as a list of per-cycle values of the field's JSON
+    type: numbers as they are (orjson writes NaN as null), booleans, integers (non-finite:
+    None, so null)."""
+    if kind == "number":
+        return block.tolist()
     if kind == "boolean":
-        return value != 0.0
-    return int(value) if value - value == 0.0 else None
+        return (block != 0.0).tolist()
+    finite = np.isfinite(block)
+    if finite.all():
+        return block.astype(np.int64).tolist()
+    ints = np.where(finite, block, 0.0).astype(np.int64).astype(object)
+    ints[~finite] = None
+    return ints.tolist()
 
 
 def main(argv: list[str] | None = None) -> int:

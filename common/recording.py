@@ -2,8 +2,9 @@
 
 Each node declares what it records as :class:`Topic` s of :class:`Field` s (name, size, unit;
 :func:`slave_topics`, :func:`master_topics`) and hands one cycle's numbers over with one call,
-:meth:`Recording.add`, which only appends them to a bounded queue. A writer thread drains the
-queue every ``flush_interval_s``, encodes each topic as one JSON message (a JSON Schema per
+:meth:`Recording.add`, which only writes them as one row into a shared-memory ring. A recorder
+process of its own (``common.recorder_process``, started by :class:`Recording`) takes the new
+rows every ``flush_interval_s``, encodes each topic as one JSON message (a JSON Schema per
 channel) and logs it through the Foxglove SDK (``foxglove-sdk``) to
 
 - MCAP files, written while the node runs and rotated by size and/or recorded time
@@ -14,11 +15,17 @@ channel) and logs it through the Foxglove SDK (``foxglove-sdk``) to
 - and, for the programs that read the older format, an ``.npz`` of whole-run arrays, saved at
   close (it grows with the run: no cap).
 
-Nothing is dropped silently: if the queue is full when a cycle is handed over (the writer
-cannot keep up), that cycle is dropped, counted, logged, and the count is on the
-``/<side>/recording`` channel, in the MCAP's closing metadata and in :meth:`Recording.counters`
-(the node's status). ``docs/recording.md`` lists the channels; ``bench/recording.py`` measures
-what the hand-over costs the 1 kHz loop.
+The node's loop shares no interpreter lock with the encoding, compression and I/O (the SDK's
+``Channel.log`` holds the GIL while the MCAP writer compresses and writes a chunk: on a thread
+of the node that stalled the loop for milliseconds), and the recorder runs at normal priority
+whatever the node's real-time settings. The node's status messages and the closing metadata go
+over a socket to the recorder; a node that dies leaves the recorder to finish the files.
+
+Nothing is dropped silently: if the ring is full when a cycle is handed over (the recorder
+cannot keep up), or the recorder failed or is gone, that cycle is dropped, counted, logged,
+and the count is on the ``/<side>/recording`` channel, in the MCAP's closing metadata and in
+:meth:`Recording.counters` (the node's status). ``docs/recording.md`` lists the channels;
+``bench/recording.py`` measures what the hand-over costs the 1 kHz loop.
 
 :func:`load` reads a recording (MCAP files or ``.npz``) back as one array per field, with the
 run's metadata as ``meta_*`` entries, the way the demo and ``python -m sim plot`` use it.
@@ -186,8 +193,9 @@ def master_topics(m: int) -> tuple[Topic, ...]:
 RECORDING_TOPIC = Topic("recording", "the recorder's own counters, once a second", (
     Field("queued", "", "cycles handed over so far", kind="integer"),
     Field("written", "", "cycles encoded and written", kind="integer"),
-    Field("dropped", "", "cycles dropped because the queue was full", kind="integer"),
-    Field("queue_high_water", "", "most cycles waiting at once", kind="integer"),
+    Field("dropped", "", "cycles dropped because the ring was full or the recorder failed",
+          kind="integer"),
+    Field("queue_high_water", "", "most cycles waiting in the ring at once", kind="integer"),
     Field("file_index", "", "index of the MCAP file being written", kind="integer")),
     per_cycle=False)
 
@@ -203,8 +211,8 @@ class RecordingOptions:
     live_port: int | None = None  # serve foxglove.websocket.v1 here (0: any free port)
     live_host: str = "127.0.0.1"  # the live server's address (loopback by default)
     live_rate_hz: float = 100.0  # per-cycle topics on the live server at most this often (Hz)
-    queue_cycles: int = 20000  # cycles the queue holds before a cycle is dropped
-    flush_interval_s: float = 0.01  # how often the writer thread drains the queue (s)
+    queue_cycles: int = 20000  # cycles the shared ring holds before a cycle is dropped
+    flush_interval_s: float = 0.01  # how often the recorder process drains the ring (s)
     log_time_offset_ns: int = 0  # added to t_ns for the messages' log time (epoch alignment)
 
     def __post_init__(self):
