@@ -275,3 +275,34 @@ def test_the_recorder_of_a_real_time_node_runs_at_normal_priority_on_every_cpu(t
     assert set(out["policies"]) == {os.SCHED_OTHER}
     everywhere = list(range(out["cpus"]))
     assert all(a == everywhere for a in out["affinities"])
+
+
+NODE_SIDE = r"""
+import sys, threading
+import numpy as np
+from common import recording
+rec = recording.Recording("slave", recording.slave_topics(2, 2),
+                          recording.RecordingOptions(path=sys.argv[1], live_port=0), 1e-3)
+values = {f.name: np.full(f.size, 0.5) if f.size else 1.0
+          for t in recording.slave_topics(2, 2) for f in t.fields}
+for k in range(3000):  # more than ten 256 KiB chunks of MCAP
+    rec.add(t_ns=k * 1_000_000, cycle=k, **values)
+    if k % 50 == 0:
+        rec.add_status(k * 1_000_000, {"side": "slave", "cycles": k})
+rec.close()
+print(rec.written, rec.dropped, "foxglove" in sys.modules, threading.active_count())
+"""
+
+
+def test_the_node_process_never_runs_the_sdk_nor_a_writer_thread(tmp_path):
+    """The stall this design removes: the SDK's ``Channel.log`` holds the GIL while the MCAP
+    writer compresses and writes a chunk. A node that records (MCAP and live) never imports the
+    SDK and starts no thread: no chunk is ever written under its interpreter lock."""
+    path = tmp_path / "s.mcap"
+    result = subprocess.run([sys.executable, "-c", NODE_SIDE, str(path)], cwd=ROOT,
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    written, dropped, sdk_loaded, threads = result.stdout.split()
+    assert (int(written), int(dropped)) == (3000, 0)
+    assert sdk_loaded == "False" and threads == "1"
+    assert path.stat().st_size > 100_000
