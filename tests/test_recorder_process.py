@@ -46,6 +46,11 @@ def new_recording(path: Path, **options) -> Recording:
                      RecordingOptions(path=str(path), **options), 1e-3)
 
 
+def process_state(pid: int) -> str:
+    text = Path(f"/proc/{pid}/stat").read_text()
+    return text[text.rindex(")") + 2]
+
+
 def gone(pid: int) -> bool:
     try:
         text = Path(f"/proc/{pid}/stat").read_text()
@@ -107,6 +112,10 @@ def test_a_stopped_recorder_never_blocks_the_loop(tmp_path):
     path = tmp_path / "m.mcap"
     rec = new_recording(path, queue_cycles=100)
     os.kill(rec.pid, signal.SIGSTOP)
+    deadline = time.monotonic() + 30
+    while process_state(rec.pid) != "T" and time.monotonic() < deadline:
+        time.sleep(0.01)  # stopped indeed before the first cycle
+    assert process_state(rec.pid) == "T"
     status = {"side": "master", "padding": "x" * 2000}
 
     def loop():
