@@ -190,8 +190,8 @@ class MasterNode(NodeBase):
             truth = getattr(hal, "truth", None)
             recorder.add(
                 t_ns=t_deadline_ns, cycle=cycle, lateness_ns=t_start - t_deadline_ns,
-                compute_ns=self.clock() - t_start, mode=int(self.mode), x=x_m.copy(),
-                xdot=xd_m.copy(), F_cm=F_cm, F_h_true=np.nan if truth is None else truth.copy(),
+                compute_ns=self.clock() - t_start, mode=int(self.mode), x=x_m,
+                xdot=xd_m, F_cm=F_cm, F_h_true=np.nan if truth is None else truth,
                 x_s=np.nan if slave is None else np.array(slave.x),
                 F_e=np.nan if slave is None else np.array(slave.force),
                 peer_seq=-1 if slave is None else slave.seq, rtt_ns=rtt, oneway_ns=oneway,

@@ -296,7 +296,7 @@ class SlaveNode(NodeBase):
         if recorder is not None:
             truth = getattr(hal, "truth", None)
             recorder.add(
-                t_ns=t_deadline_ns, cycle=cycle, q=q.copy(), v=v.copy(), lateness_ns=lateness,
+                t_ns=t_deadline_ns, cycle=cycle, q=q, v=v, lateness_ns=lateness,
                 compute_ns=t_publish - t_start,
                 phase_ns=(t_read - t_start, t_law - t_read, t_mbfc - t_law, t_write - t_mbfc,
                           t_publish - t_write),
@@ -304,8 +304,8 @@ class SlaveNode(NodeBase):
                 x=x_s, xdot=xd_s, F_e=F_e, F_cs=F_cs, tau=tau,
                 peer_seq=-1 if master is None else master.seq, rtt_ns=rtt, oneway_ns=oneway,
                 ramp=ramp, x_m=np.nan if master is None else np.array(master.x) - self.offset,
-                F_e_true=np.nan if truth is None else truth.F_e_world.copy(),
-                x_true=np.nan if truth is None else truth.tool_position.copy(),
+                F_e_true=np.nan if truth is None else truth.F_e_world,
+                x_true=np.nan if truth is None else truth.tool_position,
                 slave_port_J=sup.slave_port.net, environment_J=sup.environment_port.net,
                 coupling_J=coupling.observed_J, coupling_pc_active=coupling.active,
                 coupling_port_J=coupling.port.net, coupling_passed_J=coupling.passed_J,
