@@ -89,6 +89,7 @@ class FloorNode:
         self.loop: RateLoop | None = None
         self.seconds = 0.0
         self.done = False  # the measured window is over
+        self.busy_ns = 0  # --busy-us: a busy wait in each step, standing in for a node's compute
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         t_rx = time.monotonic_ns()
@@ -119,6 +120,10 @@ class FloorNode:
             oneway = t_rx - t_sent
             if self.first_rx_ns is None:
                 self.first_rx_ns = t_rx
+        if self.busy_ns:  # stand-in compute, before the publish as in the nodes' cycle
+            until = t_start + self.busy_ns
+            while time.monotonic_ns() < until:
+                pass
         HEADER.pack_into(self._buffer, 0, self.seq, time.monotonic_ns())
         self.publisher.put(bytes(self._buffer))
         self.seq += 1
@@ -152,6 +157,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--io-cpu", type=int, action="append")
     parser.add_argument("--lock-memory", action="store_true")
     parser.add_argument("--spin-us", type=float, default=50.0)
+    parser.add_argument("--busy-us", type=float, default=0.0,
+                        help="busy-wait this long in each step before publishing: the floor with "
+                        "a node's compute time, without its code (default 0)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s floor %(message)s")
     side = Side(args.side)
@@ -165,6 +173,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         node = FloorNode(side, session, capacity=int(args.seconds * 1000) + 2000)
         node.seconds = args.seconds
+        node.busy_ns = round(args.busy_us * 1e3)
         loop = RateLoop(node.step, 0.001, history=2000, spin_s=args.spin_us * 1e-6)
         node.loop = loop
         if args.io_cpu:  # as the nodes: the loop alone on its CPU, the session's threads not
