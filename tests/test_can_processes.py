@@ -100,11 +100,15 @@ def test_slave_process_on_can_closes_the_teleoperation_loop_like_the_sim_hal(tmp
     Not asserted: ``contact_stable``. The emulated plant advances one period per SYNC, and on a
     shared 2-CPU machine the slave loop runs below 1 kHz (600-700 Hz here), so the slave's world
     runs slower than the master's and the approach differs from run to run: some runs bounce
-    once more after the first touch (which the metric counts), before settling."""
+    once more after the first touch (which the metric counts), before settling.
+
+    6 s after engaging: the steady figures are the means of the last second, and a loaded
+    machine's slower slave world touches the block later (4 s left a run at 3.56 N, still
+    settling, while another process's real-time loops shared the two CPUs)."""
     summary_path = tmp_path / "summary.json"
     hardware = relaxed_watchdog(ROOT / "sim" / "hardware" / "paper_2dof_udp.toml", tmp_path)
     result = subprocess.run(
-        [sys.executable, "-m", "sim", "demo", "--slave-hal", "can", "--duration", "4",
+        [sys.executable, "-m", "sim", "demo", "--slave-hal", "can", "--duration", "6",
          "--hardware", str(hardware), "--out", str(tmp_path / "out"), "--json",
          str(summary_path)],
         cwd=ROOT, capture_output=True, text=True, timeout=240)
