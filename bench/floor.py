@@ -37,6 +37,7 @@ import time
 import numpy as np
 import zenoh
 
+from common import cli
 from common.messages import Flags, Mode, SlaveState, encode, new_stream_id
 from common.process import GIL_SWITCH_INTERVAL_S
 from common.rtloop import RateLoop, configure_realtime, pin_calling_thread
@@ -152,15 +153,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seconds", type=float, default=20.0,
                         help="measured time from the first peer message (s)")
     parser.add_argument("--out", required=True, help="per-cycle data (.npz)")
-    parser.add_argument("--realtime-priority", type=int)
-    parser.add_argument("--cpu", type=int, action="append")
-    parser.add_argument("--io-cpu", type=int, action="append")
-    parser.add_argument("--lock-memory", action="store_true")
+    cli.add_realtime_arguments(parser, io_cpu=True)  # as the nodes take them
     parser.add_argument("--spin-us", type=float, default=50.0)
     parser.add_argument("--busy-us", type=float, default=0.0,
                         help="busy-wait this long in each step before publishing: the floor with "
                         "a node's compute time, without its code (default 0)")
     args = parser.parse_args(argv)
+    if (problem := cli.realtime_arguments_error(args)):
+        parser.error(problem)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s floor %(message)s")
     side = Side(args.side)
     listen = (args.endpoint,) if side is Side.SLAVE else ()

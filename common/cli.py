@@ -8,6 +8,9 @@ without a traceback.
 :class:`RepeatedLineFilter` keeps a flood of one log line (``decoupled: ...`` 20 times a
 second on a loaded machine) from burying the rest: :func:`rate_limit_logging` puts it on the
 root logger's handlers.
+
+:func:`add_realtime_arguments` gives the nodes and the device emulators the same real-time
+options, and :func:`realtime_arguments_error` the same checks of them.
 """
 
 from __future__ import annotations
@@ -15,6 +18,7 @@ from __future__ import annotations
 import argparse
 import logging
 import math
+import os
 import re
 import threading
 
@@ -134,3 +138,47 @@ def float_list(text: str) -> list[float]:
         return [non_negative(item) for item in items]
     except argparse.ArgumentTypeError as exc:
         raise argparse.ArgumentTypeError(f"in {text!r}: {exc}") from None
+
+
+def add_realtime_arguments(parser: argparse.ArgumentParser, *, io_cpu: bool = False) -> None:
+    """``--realtime-priority``, ``--cpu`` and ``--lock-memory`` (and, for a node, ``--io-cpu``),
+    applied by ``common.rtloop.configure_realtime``; check them with
+    :func:`realtime_arguments_error`."""
+    parser.add_argument("--realtime-priority", type=int, metavar="N",
+                        help="SCHED_FIFO priority of every thread of the process"
+                        + (", Zenoh's included" if io_cpu else "")
+                        + " (needs CAP_SYS_NICE; warns and goes on without)")
+    parser.add_argument("--cpu", type=int, action="append", metavar="N",
+                        help="pin the process to this CPU (repeatable)" if not io_cpu else
+                        "pin the process (the loop and Zenoh's threads) to this CPU "
+                        "(repeatable)")
+    if io_cpu:
+        parser.add_argument("--io-cpu", type=int, action="append", metavar="N",
+                            help="with --cpu: Zenoh's threads (and the process's others) on "
+                            "this CPU instead, the loop alone on --cpu (repeatable)")
+    parser.add_argument("--lock-memory", action="store_true", help="mlockall (needs privilege)")
+
+
+def realtime_arguments_error(args: argparse.Namespace) -> str | None:
+    """What is wrong with the real-time options (``None``: nothing): a priority outside
+    SCHED_FIFO's range, a CPU this process may not run on, ``--io-cpu`` without ``--cpu``.
+    Settings that are valid but not permitted here (no CAP_SYS_NICE) are left to
+    ``common.rtloop.configure_realtime``, which warns and goes on without them."""
+    priority = args.realtime_priority
+    if priority is not None and hasattr(os, "sched_get_priority_min"):
+        low = os.sched_get_priority_min(os.SCHED_FIFO)
+        high = os.sched_get_priority_max(os.SCHED_FIFO)
+        if not low <= priority <= high:
+            return (f"--realtime-priority must be a SCHED_FIFO priority in {low}..{high}, got "
+                    f"{priority}")
+    io_cpus = getattr(args, "io_cpu", None)
+    if io_cpus and not args.cpu:
+        return "--io-cpu needs --cpu (the loop's CPU)"
+    if hasattr(os, "sched_getaffinity"):
+        allowed = sorted(os.sched_getaffinity(0))
+        for option, cpus in (("--cpu", args.cpu), ("--io-cpu", io_cpus)):
+            wrong = [cpu for cpu in cpus or () if cpu not in allowed]
+            if wrong:
+                return (f"{option} {wrong[0]}: not a CPU this process may run on (it may use "
+                        f"{', '.join(map(str, allowed))})")
+    return None

@@ -120,16 +120,7 @@ def build_parser(side: str) -> argparse.ArgumentParser:
     parser.add_argument("--config", metavar="FILE", help="node config (TOML); [sim] for --hal sim")
     add_robot_arguments(parser)
     parser.add_argument("--duration", type=cli.positive, metavar="S", help="stop after S seconds")
-    parser.add_argument("--realtime-priority", type=int, metavar="N",
-                        help="SCHED_FIFO priority of every thread of the process, Zenoh's "
-                        "included (needs CAP_SYS_NICE; warns otherwise)")
-    parser.add_argument("--cpu", type=int, action="append", metavar="N",
-                        help="pin the process (the loop and Zenoh's threads) to this CPU "
-                        "(repeatable)")
-    parser.add_argument("--io-cpu", type=int, action="append", metavar="N",
-                        help="with --cpu: Zenoh's threads (and the process's others) on this "
-                        "CPU instead, the loop alone on --cpu (repeatable)")
-    parser.add_argument("--lock-memory", action="store_true", help="mlockall (needs privilege)")
+    cli.add_realtime_arguments(parser, io_cpu=True)
     parser.add_argument("--spin-us", type=float, default=50.0, metavar="US",
                         help="busy-wait this long before each deadline (default: %(default)s; "
                         "more is tighter timing on an idle core, 0 saves CPU)")
@@ -256,6 +247,9 @@ def run(side: str, node_class, argv: list[str] | None = None,
 
 
 def _run(side, node_class, parser, args, phase) -> int:
+    realtime_error = cli.realtime_arguments_error(args)
+    if realtime_error:
+        parser.error(realtime_error)
     try:
         config, sim_scenario, _profile = load_node_setup(args.config, args.robot,
                                                          args.robot_profile)
@@ -276,13 +270,9 @@ def _run(side, node_class, parser, args, phase) -> int:
     # (the threads that exist already are set one by one), so none of the process's threads
     # is left at normal priority on another CPU (common.rtloop.configure_realtime).
     # With --io-cpu they start there instead, and the loop's thread moves to --cpu (_serve).
-    if args.io_cpu and not args.cpu:
-        parser.error("--io-cpu needs --cpu (the loop's CPU)")
-    try:
-        configure_realtime(priority=args.realtime_priority, lock_memory=args.lock_memory,
-                           cpus=args.io_cpu or args.cpu)
-    except ValueError as exc:  # a priority out of range, no CPU
-        parser.error(str(exc))
+    # The options were checked at the start (cli.realtime_arguments_error).
+    configure_realtime(priority=args.realtime_priority, lock_memory=args.lock_memory,
+                       cpus=args.io_cpu or args.cpu)
     link = node = None
     try:
         try:

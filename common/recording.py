@@ -107,6 +107,16 @@ def _f(name, unit, doc, size=0, kind="number"):
     return Field(name, unit, doc, size, kind)
 
 
+def _coupling_fields(peer: str) -> tuple[Field, ...]:
+    """The coupling 2-port's energy at one side, ``peer`` the other (both sides record it)."""
+    return (
+        _f("coupling_J", "J", "coupling observer: energy this side may still let out "
+           "(the tank W)"),
+        _f("coupling_port_J", "J", "net energy into the coupling 2-port at this side"),
+        _f("coupling_passed_J", "J", f"energy passed on to the {peer} (sent)"),
+        _f("peer_passed_J", "J", f"energy the {peer} reports passed on (null: none yet)"))
+
+
 def slave_topics(n: int, m: int) -> tuple[Topic, ...]:
     """The slave's channels for ``n`` joints and ``m`` task axes (``docs/recording.md``)."""
     return (
@@ -127,11 +137,7 @@ def slave_topics(n: int, m: int) -> tuple[Topic, ...]:
         Topic("energy", "energy through each port (J, cumulative net in)", (
             _f("slave_port_J", "J", "into the slave 2-port, eq. 5 (supervisor)"),
             _f("environment_J", "J", "into the environment, F_e^T x' (supervisor)"),
-            _f("coupling_J", "J", "coupling observer: energy this side may still let out "
-               "(the tank W)"),
-            _f("coupling_port_J", "J", "net energy into the coupling 2-port at this side"),
-            _f("coupling_passed_J", "J", "energy passed on to the master (sent)"),
-            _f("peer_passed_J", "J", "energy the master reports passed on (null: none yet)"))),
+            *_coupling_fields("master"))),
         Topic("supervisor", "supervisor state and passivity action", (
             _f("state", "", "supervisor state: 0 idle, 1 engaged, 2 hold, 3 fault",
                kind="integer"),
@@ -167,12 +173,8 @@ def master_topics(m: int) -> tuple[Topic, ...]:
             _f("F_cm", "N", "force the device applies on the handle (law, clipped)", m),
             _f("F_h_true", "N", "the operator's true force on the handle (simulator only)", m),
             _f("F_e", "N", "the slave's measured contact force (its message)", m))),
-        Topic("energy", "energy through the master's port (J, cumulative)", (
-            _f("coupling_J", "J", "coupling observer: energy this side may still let out "
-               "(the tank W)"),
-            _f("coupling_port_J", "J", "net energy into the coupling 2-port at this side"),
-            _f("coupling_passed_J", "J", "energy passed on to the slave (sent)"),
-            _f("peer_passed_J", "J", "energy the slave reports passed on (null: none yet)"))),
+        Topic("energy", "energy through the master's port (J, cumulative)",
+              _coupling_fields("slave")),
         Topic("supervisor", "coupling mode and passivity action", (
             _f("mode", "", "0 idle, 1 engaged, 2 hold, 3 fault", kind="integer"),
             _f("deadman", "", "the dead-man switch is held", kind="boolean"),

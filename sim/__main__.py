@@ -248,7 +248,7 @@ def _can_devices(args: argparse.Namespace) -> int:
     if args.duration is not None and not args.duration > 0:
         print("error: --duration must be > 0", file=sys.stderr)
         return 2
-    realtime_error = _realtime_error(args)
+    realtime_error = cli.realtime_arguments_error(args)
     if realtime_error:
         print(f"error: {realtime_error}", file=sys.stderr)
         return 2
@@ -321,38 +321,6 @@ def _can_devices(args: argparse.Namespace) -> int:
     print(f"can-devices stopped after {host.steps} plant periods, "
           f"{time.process_time():.1f} s of CPU{per_period}", flush=True)
     return 0
-
-
-def _realtime_error(args: argparse.Namespace) -> str | None:
-    """What is wrong with ``--realtime-priority`` and ``--cpu`` (None: nothing): a priority
-    outside SCHED_FIFO's range, or a CPU this process may not run on. Settings that are valid
-    but not permitted here (no CAP_SYS_NICE) are left to ``configure_realtime``, which warns
-    and goes on without them, as the nodes do."""
-    import os
-
-    if args.realtime_priority is not None and hasattr(os, "sched_get_priority_min"):
-        low = os.sched_get_priority_min(os.SCHED_FIFO)
-        high = os.sched_get_priority_max(os.SCHED_FIFO)
-        if not low <= args.realtime_priority <= high:
-            return (f"--realtime-priority must be a SCHED_FIFO priority in {low}..{high}, got "
-                    f"{args.realtime_priority}")
-    if args.cpu is not None and hasattr(os, "sched_getaffinity"):
-        allowed = sorted(os.sched_getaffinity(0))
-        wrong = [cpu for cpu in args.cpu if cpu not in allowed]
-        if wrong:
-            return (f"--cpu {wrong[0]}: not a CPU this process may run on (it may use "
-                    f"{', '.join(map(str, allowed))})")
-    return None
-
-
-def _add_realtime_arguments(parser: argparse.ArgumentParser) -> None:
-    """The nodes' real-time options (``python -m slave --help``), for the device emulators."""
-    parser.add_argument("--realtime-priority", type=int, metavar="N",
-                        help="SCHED_FIFO priority of every thread of the process (needs "
-                        "CAP_SYS_NICE; warns and goes on without)")
-    parser.add_argument("--cpu", type=int, action="append", metavar="N",
-                        help="pin the process to this CPU (repeatable)")
-    parser.add_argument("--lock-memory", action="store_true", help="mlockall (needs privilege)")
 
 
 def _sentence(text: str) -> str:
@@ -443,7 +411,7 @@ def main(argv: list[str] | None = None) -> int:
                      "first enabled; default: released, pressed 0.3 s after)")
     dev.add_argument("--record", metavar="FILE", help="save the plant's ground truth at each "
                      "sample (.npz, written at exit; it grows with the run)")
-    _add_realtime_arguments(dev)
+    cli.add_realtime_arguments(dev)
     dev.set_defaults(func=_can_devices)
     from sim import plot as plot_command
 

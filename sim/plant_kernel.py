@@ -236,6 +236,18 @@ def _wall_push(x, J, v, scalars):
 
 
 @numba.njit(cache=True)
+def _integrate(x, xdot, a, can_stick, dt):
+    """Semi-implicit Euler over ``dt``, in place: the velocity first, then the position with
+    it. A coordinate with friction whose velocity would reverse within the step stops."""
+    for i in range(x.shape[0]):
+        wi = xdot[i]
+        wn = wi + dt * a[i]
+        xdot[i] = 0.0 if wi * wn < 0.0 and can_stick[i] != 0.0 else wn
+    for i in range(x.shape[0]):
+        x[i] = x[i] + dt * xdot[i]
+
+
+@numba.njit(cache=True)
 def _symmetric(M_upper, out):
     """``out`` = the symmetric matrix whose upper triangle is that of ``M_upper``."""
     n = out.shape[0]
@@ -267,14 +279,7 @@ def rigid_substep(M_upper, nle, J, x, plant, scalars):
         scalars[E_ENV] -= dt * F_x * xd_x
     scalars[F_X] = F_x
     friction_accelerations(M, tau_net, v, plant, scalars[STRIBECK_VELOCITY], a, f)
-    can_stick = plant[CAN_STICK]
-    for i in range(n):
-        vi = v[i]
-        vn = vi + dt * a[i]
-        # A joint with friction whose velocity would reverse within the step stops.
-        v[i] = 0.0 if vi * vn < 0.0 and can_stick[i] != 0.0 else vn
-    for i in range(n):
-        q[i] = q[i] + dt * v[i]
+    _integrate(q, v, a, plant[CAN_STICK], dt)
     scalars[FILTER_X] += scalars[ALPHA] * (-F_x - scalars[FILTER_X])
 
 
@@ -305,13 +310,7 @@ def compliant_substep(M_upper, nle, J, x, plant, scalars):
         motor_net[i] = tau[i] - tau_s[i]
     friction_accelerations(_block(plant, MOTOR_INERTIA), motor_net, theta_dot, plant,
                            scalars[STRIBECK_VELOCITY], a, f)
-    can_stick = plant[CAN_STICK]
-    for i in range(n):
-        wi = theta_dot[i]
-        wn = wi + dt * a[i]
-        theta_dot[i] = 0.0 if wi * wn < 0.0 and can_stick[i] != 0.0 else wn
-    for i in range(n):
-        theta[i] = theta[i] + dt * theta_dot[i]
+    _integrate(theta, theta_dot, a, plant[CAN_STICK], dt)
     # the links: M q'' = tau_link
     M = _block(plant, _M)
     _symmetric(M_upper, M)

@@ -199,26 +199,19 @@ def test_twoport_stable_verdict_has_no_rounding_noise():
     assert main(["--mass", "0.5", "--model-mass", "0.45", "--kv", "30", "--damping", "0"]) == 1
 
 
-def test_a_master_without_a_slave_says_where_it_waits():
+@pytest.mark.parametrize("side, flag, says", [
+    ("master", "--connect", "waiting for a slave at"),
+    ("slave", "--listen", "waiting for a master on"),
+])
+def test_a_node_without_its_peer_says_where_it_waits(side, flag, says):
     from sim.demo import free_port
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    result = subprocess.run([sys.executable, "-m", "master", "--hal", "sim", "--connect",
-                             endpoint, "--duration", "3"], cwd=ROOT, capture_output=True,
-                            text=True, timeout=60)
+    result = subprocess.run([sys.executable, "-m", side, "--hal", "sim", flag, endpoint,
+                             "--duration", "3"], cwd=ROOT, capture_output=True, text=True,
+                            timeout=60)
     assert result.returncode == 0, result.stderr
-    assert f"waiting for a slave at {endpoint}" in result.stderr
-
-
-def test_a_slave_without_a_master_says_where_it_listens():
-    from sim.demo import free_port
-
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    result = subprocess.run([sys.executable, "-m", "slave", "--hal", "sim", "--listen",
-                             endpoint, "--duration", "3"], cwd=ROOT, capture_output=True,
-                            text=True, timeout=60)
-    assert result.returncode == 0, result.stderr
-    assert f"waiting for a master on {endpoint}" in result.stderr
+    assert f"{says} {endpoint}" in result.stderr
 
 
 def test_the_status_line_reads_the_nodes_status_maps():

@@ -269,6 +269,9 @@ def test_bad_arguments_exit_2_with_a_message(tmp_path):
         ["--hal", "sim", "--environment", "granite", "--listen", "tcp/127.0.0.1:1"],
         ["--hal", "sim", "--io-cpu", "0"],  # Zenoh's CPU without the loop's
         ["--hal", "sim", "--cpu", "0", "--io-cpu", "x"],
+        ["--hal", "sim", "--cpu", "4096"],  # not a CPU this process may run on
+        ["--hal", "sim", "--cpu", "0", "--io-cpu", "4096"],
+        ["--hal", "sim", "--realtime-priority", "0"],
     ]
     for args in cases:
         result = subprocess.run([sys.executable, "-m", "slave", *args], cwd=ROOT,

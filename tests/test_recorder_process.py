@@ -26,6 +26,7 @@ from mcap.reader import make_reader
 
 from common import recording
 from common.recording import Recording, RecordingOptions, load
+from tests.test_recording import recorder_processes
 
 ROOT = Path(__file__).resolve().parents[1]
 PERIOD_NS = 1_000_000
@@ -219,10 +220,10 @@ def test_a_missing_field_is_named(tmp_path):
 
 
 def test_a_file_that_cannot_be_created_is_refused_before_any_cycle(tmp_path):
-    before = set(recorder_children())
+    before = set(recorder_processes(os.getpid()))
     with pytest.raises(FileNotFoundError):
         new_recording(tmp_path / "no" / "such" / "folder" / "m.mcap")
-    assert set(recorder_children()) == before  # reaped
+    assert set(recorder_processes(os.getpid())) == before  # reaped
 
 
 def test_a_taken_live_port_is_refused_in_the_process(tmp_path):
@@ -233,22 +234,7 @@ def test_a_taken_live_port_is_refused_in_the_process(tmp_path):
         with pytest.raises(RuntimeError, match="in use"):
             Recording("master", recording.master_topics(1), RecordingOptions(live_port=port),
                       1e-3)
-    assert recorder_children() == []
-
-
-def recorder_children() -> list[int]:
-    pids = []
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            text = stat.read_text()
-            cmdline = (stat.parent / "cmdline").read_bytes()
-        except OSError:
-            continue
-        rest = text[text.rindex(")") + 2:].split()
-        if int(rest[1]) == os.getpid() and rest[0] not in "ZX" \
-                and b"common.recorder_process" in cmdline:
-            pids.append(int(stat.parent.name))
-    return pids
+    assert recorder_processes(os.getpid()) == []
 
 
 REALTIME_PARENT = r"""

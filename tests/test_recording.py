@@ -430,7 +430,8 @@ def test_the_foxglove_layout_refers_to_recorded_channels_and_fields():
 
 
 def recorder_processes(parent_pid: int) -> list[int]:
-    """The recorder processes (``common.recorder_process``) whose parent is ``parent_pid``."""
+    """The recorder processes (``common.recorder_process``) whose parent is ``parent_pid``, an
+    exited one not yet reaped (a zombie) included."""
     found = []
     for stat in Path("/proc").glob("[0-9]*/stat"):
         try:
