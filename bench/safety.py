@@ -47,13 +47,12 @@ ENGAGED, HOLD = 1, 2  # slave.node.STATE_CODES
 RATES = (2000, 10000, 0)
 
 
-IO_CPU: int | None = None  # --slave-io-cpu: the slave's Zenoh threads apart from its loop
-
-
-def _rt(realtime: bool, cpu: int, side: str = "master") -> list[str]:
+def _rt(realtime: bool, cpu: int, io_cpu: int | None = None) -> list[str]:
+    """The real-time options of a node: SCHED_FIFO 40 on ``cpu``; with ``io_cpu``
+    (``--slave-io-cpu``), its Zenoh threads there and its loop alone on ``cpu``."""
     if not realtime:
         return []
-    io = ["--io-cpu", str(IO_CPU)] if side == "slave" and IO_CPU is not None else []
+    io = [] if io_cpu is None else ["--io-cpu", str(io_cpu)]
     return ["--realtime-priority", "40", "--cpu", str(cpu), *io]
 
 
@@ -68,11 +67,12 @@ def hold_reasons(log: Path) -> dict[str, int]:
     return reasons
 
 
-def flood_run(tmp: Path, flood_s: float, realtime: bool = False) -> dict:
+def flood_run(tmp: Path, flood_s: float, realtime: bool = False,
+              io_cpu: int | None = None) -> dict:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     slave = start_process("slave", ["--hal", "sim", "--listen", endpoint, "--duration", "120",
                                     "--record", str(tmp / "slave.npz"),
-                                    *_rt(realtime, 1, "slave")],
+                                    *_rt(realtime, 1, io_cpu)],
                           tmp / "slave.log")
     master = start_process("master", ["--hal", "sim", "--connect", endpoint, "--duration",
                                       "120", *_rt(realtime, 0)], tmp / "master.log")
@@ -115,12 +115,13 @@ def flood_run(tmp: Path, flood_s: float, realtime: bool = False) -> dict:
     return result
 
 
-def release_run(tmp: Path, releases: int, realtime: bool = False) -> dict:
+def release_run(tmp: Path, releases: int, realtime: bool = False,
+                io_cpu: int | None = None) -> dict:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     peer = ScriptedMaster(endpoint, flags=Flags.ENGAGE_REQUEST).start()  # released at first
     slave = start_process("slave", ["--hal", "sim", "--listen", endpoint, "--duration", "120",
                                     "--record", str(tmp / "release.npz"),
-                                    *_rt(realtime, 1, "slave")],
+                                    *_rt(realtime, 1, io_cpu)],
                           tmp / "release.log")
     marks = []
     try:
@@ -174,13 +175,11 @@ def main() -> int:
                         "alone on CPU 1 (--io-cpu)")
     parser.add_argument("--json", metavar="FILE")
     args = parser.parse_args()
-    global IO_CPU
-    IO_CPU = args.slave_io_cpu
     runs = []
     for i in range(args.runs):
         with tempfile.TemporaryDirectory(prefix="twoport-safety-") as tmp:
-            run = flood_run(Path(tmp), args.flood_s, args.realtime)
-            run |= release_run(Path(tmp), args.releases, args.realtime)
+            run = flood_run(Path(tmp), args.flood_s, args.realtime, args.slave_io_cpu)
+            run |= release_run(Path(tmp), args.releases, args.realtime, args.slave_io_cpu)
         runs.append(run)
         print(f"run {i + 1}: " + json.dumps(run, default=float), flush=True)
 

@@ -126,7 +126,7 @@ class SlaveNode(NodeBase):
         self._no_force = np.zeros(self.m)  # read-only: F_cs when the coupling is off
         self._no_force.flags.writeable = False
         # what a recording of this node holds; a common.recording.Recording set here gets
-        # each cycle's numbers (one call, a hand-over to its writer thread)
+        # each cycle's numbers (one call: a copy into its recorder process's ring)
         self.record_topics = recording.slave_topics(self.model.nv, self.m)
         self.recorder: recording.Recording | None = None
         self._prev_step_ns = -1  # the previous cycle's whole step, its recording included
