@@ -14,7 +14,8 @@ What each test runs is what the guide says, read from the guide and the deploy f
 
 systemd itself is not run: the processes run without the unit's user, scheduling, limits and
 sandbox. When the tests run as root, the processes get no capabilities (``setpriv``), so the
-units' real-time requests (SCHED_FIFO 80, mlockall, CPU 3) are refused and logged, as for an
+units' real-time requests (SCHED_FIFO 80, mlockall; CPUs 3 and 2, moved onto this machine's
+CPUs as the guide says to, ``machine_cpu``) are refused and logged, as for an
 unprivileged user without the unit's limits, and the shared machine is spared a FIFO loop.
 The tests look only at the processes' log lines (up, peer appeared, stopped) and exit codes,
 not at message contents. Every Zenoh session has multicast scouting off (the shipped configs)
@@ -101,6 +102,13 @@ class Site:
         return local
 
 
+def machine_cpu(cpu: int) -> int:
+    """The unit's CPU number moved onto this machine's (the guide: use your machine's CPU
+    numbers in ``--cpu``/``--io-cpu``); the nodes refuse a CPU they may not run on."""
+    allowed = sorted(os.sched_getaffinity(0))
+    return allowed[cpu % len(allowed)]
+
+
 class Process:
     """One master or slave process, its log in a file."""
 
@@ -121,8 +129,10 @@ class Process:
         argv = unit_command(host, variant, resolve=lambda p: site.resolve(host, p))
         assert argv[0] == VENV_PYTHON
         local = [sys.executable]
-        for word in argv[1:]:
-            if word.startswith("/etc/twoport/zenoh/"):
+        for before, word in zip(argv, argv[1:], strict=False):
+            if before in ("--cpu", "--io-cpu"):
+                word = str(machine_cpu(int(word)))
+            elif word.startswith("/etc/twoport/zenoh/"):
                 word = str(site.config(host, word, tmp))
             elif word.startswith("/etc/"):
                 word = str(site.resolve(host, word))
